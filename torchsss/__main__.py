@@ -1,0 +1,5 @@
+import sys
+
+from torchsss.cli import main
+
+sys.exit(main())
