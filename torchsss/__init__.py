@@ -18,8 +18,9 @@ Glossary (units: lengths in mm, coefficients in mm^-1, angles in radians):
 ``S_d``             diffuse BSSRDF (1/pi) F_t R_d F_t [mm^-2 sr^-1]
 ==================  ==========================================================================
 
-Submodules: ``optics`` (Fresnel), ``dipole`` (diffusion profiles), ``bssrdf`` (S_d and S^(1)),
-``materials`` (measured presets); the rest are imported on first use.
+Submodules (imported on first use): ``optics`` (Fresnel), ``dipole`` (diffusion profiles),
+``bssrdf`` (S_d and S^(1)), ``materials`` (measured presets), ``montecarlo``, ``io``, ``mesh``,
+``atlas``, ``operators``, ``simulate``, ``dataset``, ``transfer``, ``fit``, ``export``, ``relight``.
 """
 
 from __future__ import annotations
@@ -28,9 +29,10 @@ import importlib
 
 __version__ = "0.1.0"
 
-from torchsss import dipole, materials, optics  # noqa: E402  (light, always available)
-
 _LAZY = {
+    "optics",
+    "dipole",
+    "materials",
     "bssrdf",
     "montecarlo",
     "profile_fit",
@@ -54,4 +56,4 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'torchsss' has no attribute {name!r}")
 
 
-__all__ = ["__version__", "optics", "dipole", "materials", *sorted(_LAZY)]
+__all__ = ["__version__", *sorted(_LAZY)]
