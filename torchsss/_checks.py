@@ -6,6 +6,8 @@ Messages read ``"<function>(): <arg> must <rule>; got <value>"`` (STYLE.md). Dat
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 
@@ -61,7 +63,7 @@ def common_float(fn: str, **tensors) -> dict[str, torch.Tensor]:
         raise TorchSSSValueError(f"{fn}(): tensors must share one device; got {desc}")
     device = next(iter(devices)) if devices else None
     fdt = [t.dtype for t in ts.values() if t.is_floating_point()]
-    dtype = torch.promote_types(*fdt, *fdt[:1]) if fdt else torch.get_default_dtype()
+    dtype = functools.reduce(torch.promote_types, fdt) if fdt else torch.get_default_dtype()
     out = {}
     for k, v in tensors.items():
         out[k] = torch.as_tensor(v, dtype=dtype, device=device)

@@ -57,7 +57,7 @@ def _fresnel_r(cos_i: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
     # double-where keeps sqrt and the divisions away from 0 in the branch that is not taken
     cos_t = torch.sqrt(torch.where(ok, arg, torch.ones_like(arg)))
     ci = torch.where(ok, cos_i, torch.ones_like(cos_i))
-    # amplitude coefficients r_par = (eta c_i - c_t)/(eta c_i + c_t), r_perp = (c_i - eta c_t)/(c_i + eta c_t)
+    # amplitudes r_par = (eta c_i - c_t)/(eta c_i + c_t), r_perp = (c_i - eta c_t)/(c_i + eta c_t)
     r_par = (eta * ci - cos_t) / (eta * ci + cos_t)
     r_perp = (ci - eta * cos_t) / (ci + eta * cos_t)
     f = 0.5 * (r_par * r_par + r_perp * r_perp)
@@ -153,7 +153,7 @@ def _moment_exact(eta: torch.Tensor, i: int, internal: bool) -> torch.Tensor:
 
 
 def _moment_polynomial(eta: torch.Tensor, i: int) -> torch.Tensor:
-    """d'Eon and Irving 2011 fits of C_1, C_2 (pbrt-v3 ``FresnelMoment1/2``; argument n_in/n_out)."""
+    """d'Eon and Irving 2011 fits of C_1, C_2 (pbrt-v3 ``FresnelMoment1/2``; eta = n_in/n_out)."""
     e = eta
     if i == 1:
         lo = 0.45966 - 1.73965 * e + 3.37668 * e**2 - 3.904945 * e**3 + 2.49277 * e**4
