@@ -15,6 +15,7 @@ Writes are atomic (temporary file, then rename).
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import os
 import sys
@@ -88,6 +89,17 @@ class ExrImage:
         return self.data[self.channels.index(name)]
 
 
+def _c_fflush() -> None:
+    """Flush C stdio buffers (C++ std::cout writes through them), so the library's messages land
+    in the capture rather than after it."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):  # pragma: no cover - no libc symbol table
+        pass
+
+
 @contextlib.contextmanager
 def _capture_c_output():
     """Capture what the OpenEXR library prints on file descriptors 1 and 2 (for some truncations
@@ -95,6 +107,7 @@ def _capture_c_output():
     mixing into the caller's output (``exr-info --json`` must stay parseable)."""
     captured: list[str] = []
     saved: dict[int, int] = {}
+    py_out = io.StringIO()
     with tempfile.TemporaryFile(mode="w+b") as tmp:
         try:
             sys.stdout.flush()
@@ -103,15 +116,19 @@ def _capture_c_output():
                 with contextlib.suppress(OSError):
                     saved[fd] = os.dup(fd)
                     os.dup2(tmp.fileno(), fd)
-            yield captured
+            # The bindings may also print through Python's sys.stdout (pybind11 py::print).
+            with contextlib.redirect_stdout(py_out), contextlib.redirect_stderr(py_out):
+                yield captured
         finally:
             sys.stdout.flush()
             sys.stderr.flush()
+            _c_fflush()
             for fd, dup in saved.items():
                 os.dup2(dup, fd)
                 os.close(dup)
             tmp.seek(0)
             captured.append(tmp.read().decode("utf-8", "replace").strip())
+            captured.append(py_out.getvalue().strip())
 
 
 def _to_numpy(data, fn: str) -> np.ndarray:
@@ -228,10 +245,6 @@ def write_exr(path, data, channels, attrs: dict | None = None, half=False, *,
         if unknown:
             raise ExrError(f"{fn}(): half must be a bool or a subset of channels; got {unknown}")
 
-    planes: dict[str, np.ndarray] = {}
-    for i, name in enumerate(channels):
-        p = arr[i].astype(np.float16 if name in half_set else np.float32)
-        planes[name] = np.ascontiguousarray(p)  # non-contiguous planes are silently garbled
     if not allow_nonfinite:
         report = _nonfinite_report({c: arr[i].astype(np.float64) for i, c in enumerate(channels)})
         if report:
@@ -243,6 +256,10 @@ def write_exr(path, data, channels, attrs: dict | None = None, half=False, *,
                 f"got larger values in {sorted(over)}"
             )
 
+    planes: dict[str, np.ndarray] = {}
+    for i, name in enumerate(channels):
+        p = arr[i].astype(np.float16 if name in half_set else np.float32)
+        planes[name] = np.ascontiguousarray(p)  # non-contiguous planes are silently garbled
     user = {} if attrs is None else dict(attrs)
     header = {
         "compression": getattr(OpenEXR, _COMPRESSION[compression]),
