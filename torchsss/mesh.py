@@ -121,6 +121,9 @@ def check_mesh(mesh, source: str = "mesh", *, allow_nonmanifold: bool = False, f
     warnings: list[str] = []
     has_uv = getattr(m.visual, "uv", None) is not None and len(m.visual.uv) == len(v)
 
+    n_ref = len(m.vertices)
+    m.remove_unreferenced_vertices()
+    n_unref = n_ref - len(m.vertices)
     n0 = len(m.vertices)
     m.merge_vertices(merge_tex=False, merge_norm=True)
     if len(m.vertices) < n0:
@@ -146,8 +149,9 @@ def check_mesh(mesh, source: str = "mesh", *, allow_nonmanifold: bool = False, f
         m.update_faces(keep)
     n1 = len(m.vertices)
     m.remove_unreferenced_vertices()
-    if len(m.vertices) < n1:
-        repairs.append(f"removed {n1 - len(m.vertices)} unreferenced vertices")
+    n_unref += n1 - len(m.vertices)
+    if n_unref:
+        repairs.append(f"removed {n_unref} unreferenced vertices")
 
     # Topology on the welded surface (UV seams split vertices but not the surface).
     wv, wf, _ = weld(m.vertices, m.faces)
