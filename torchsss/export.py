@@ -1,0 +1,559 @@
+"""Ship a transfer model out of torch: ONNX export that verifies itself, plus a JSON sidecar.
+
+The exported graph follows the transfer model contract (NOTES.md): input ``E`` ``(B, C, H, W)``
+float32, the flux entering per texel [W] (after the entry Fresnel term), output ``B`` of the same
+shape, the exitant radiant exitance per texel [W mm^-2]; the batch axis is dynamic.
+
+:func:`export_onnx` exports with the dynamo exporter (``torch.export``), opset 18 by default, the
+weights inside the ``.onnx`` (``external_data=False``: one file), then runs the graph in
+onnxruntime against eager torch on random inputs and on unit impulses. Only when the error is
+within tolerance are ``NAME.onnx`` and ``NAME.json`` renamed into place; otherwise
+:class:`ParityError` is raised and nothing is written under the final names.
+
+Relative error measure (:func:`relative_error`): for every test input ``b`` and channel ``c``
+the largest absolute difference over the texels, divided by the peak magnitude of the torch output
+on that plane, ``max_hw |y_ort - y_torch| / max_hw |y_torch|``; where a plane is all zero the
+peak of the whole sample is used (and 1 where that is zero too). The figure reported as
+``max_rel_err`` is the largest over all inputs and channels. Normalizing by the plane's peak, not
+per texel, keeps the measure meaningful for impulse responses that fall to (near) zero far from
+the hit, where a per-texel ratio would be dominated by float32 round-off of tiny values. The
+relative L2 error ``||y_ort - y_torch||_2 / ||y_torch||_2`` over everything is reported too.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import datetime as _dt
+import hashlib
+import io
+import json
+import os
+import shutil
+import tempfile
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchsss._checks import TorchSSSValueError
+from torchsss.fileio import write_json
+
+__all__ = [
+    "SIDECAR_FORMAT",
+    "ExportError",
+    "ParityError",
+    "ExportResult",
+    "export_onnx",
+    "relative_error",
+    "parity_inputs",
+    "ort_session",
+    "run_onnx",
+    "read_sidecar",
+    "validate_sidecar",
+    "sha256_file",
+]
+
+SIDECAR_FORMAT = "torchsss-transfer-onnx"
+SIDECAR_VERSION = 1
+INPUT_NAME = "E"
+OUTPUT_NAME = "B"
+DEFAULT_OPSET = 18
+DEFAULT_TOL = 1e-5
+UNITS = {"length": "mm", "flux": "W", "input": "W", "output": "W mm^-2"}
+_REQUIRED_KEYS = {
+    "format": str,
+    "version": int,
+    "onnx_file": str,
+    "onnx_sha256": str,
+    "input": dict,
+    "output": dict,
+    "texture_size": list,
+    "channels": int,
+    "wavelengths_nm": (list, type(None)),
+    "units": dict,
+    "mesh_file": (str, type(None)),
+    "mesh_sha256": (str, type(None)),
+    "torchsss_version": str,
+    "opset": int,
+    "parity": dict,
+}
+
+
+class ExportError(TorchSSSValueError):
+    """The model could not be exported (the message names the step and the cause)."""
+
+
+class ParityError(ExportError):
+    """onnxruntime disagrees with torch beyond the tolerance; nothing was written."""
+
+
+@dataclass(frozen=True)
+class ExportResult:
+    """What :func:`export_onnx` wrote.
+
+    Attributes:
+        onnx_path: the final ``NAME.onnx``.
+        sidecar_path: the final ``NAME.json``.
+        sidecar: the sidecar's contents (a dict, as written).
+    """
+
+    onnx_path: Path
+    sidecar_path: Path
+    sidecar: dict
+
+    @property
+    def max_rel_err(self) -> float:
+        return float(self.sidecar["parity"]["max_rel_err"])
+
+
+def sha256_file(path) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------
+# parity
+
+
+def relative_error(y, y_ref) -> tuple[float, float]:
+    """Peak-normalized max error and relative L2 error of ``y`` against ``y_ref``.
+
+    Args:
+        y, y_ref: ``(B, C, H, W)`` arrays or tensors (any float dtype; compared in float64).
+
+    Returns:
+        ``(max_rel_err, rel_l2)``: ``max_{b,c} max_hw |y - y_ref| / peak_{b,c}`` with ``peak_{b,c}
+        = max_hw |y_ref[b, c]|`` (the sample's peak over all channels where that plane is zero, 1
+        where the sample is zero), and ``||y - y_ref||_2 / ||y_ref||_2`` (the absolute L2 norm
+        of the difference when ``y_ref`` is all zero). Non-finite values give ``inf``.
+    """
+    a = np.asarray(y.detach().cpu() if isinstance(y, torch.Tensor) else y, dtype=np.float64)
+    r = np.asarray(y_ref.detach().cpu() if isinstance(y_ref, torch.Tensor) else y_ref,
+                   dtype=np.float64)
+    if a.shape != r.shape or a.ndim != 4:
+        raise TorchSSSValueError(f"relative_error(): y and y_ref must both have shape "
+                                 f"(B, C, H, W); got {a.shape} and {r.shape}")
+    if not (np.isfinite(a).all() and np.isfinite(r).all()):
+        return float("inf"), float("inf")
+    d = np.abs(a - r)
+    peak = np.abs(r).max(axis=(2, 3))  # (B, C)
+    sample_peak = peak.max(axis=1, keepdims=True)
+    sample_peak = np.where(sample_peak > 0, sample_peak, 1.0)
+    peak = np.where(peak > 0, peak, sample_peak)
+    max_rel = float((d.max(axis=(2, 3)) / peak).max()) if d.size else 0.0
+    nr = float(np.linalg.norm(r))
+    rel_l2 = float(np.linalg.norm(d)) / (nr if nr > 0 else 1.0)
+    return max_rel, rel_l2
+
+
+def parity_inputs(shape, *, mask=None, n_random: int = 3, n_impulses: int = 8,
+                  seed: int = 0) -> dict[str, torch.Tensor]:
+    """The test inputs used to verify an export.
+
+    Args:
+        shape: ``(C, H, W)`` of one texture.
+        mask: optional ``(H, W)`` bool of valid texels; random inputs are zero outside it and
+            impulses hit only valid texels.
+        n_random: batch size of uniform [0, 1) random flux textures.
+        n_impulses: batch size of unit impulses (1 W at one texel of one channel; channels
+            cycle, texels drawn at random without replacement).
+        seed: RNG seed (the inputs are reproducible).
+
+    Returns:
+        ``{"random": (n_random, C, H, W), "impulse": (n_impulses, C, H, W)}`` float32 tensors.
+    """
+    C, H, W = (int(s) for s in shape)
+    g = torch.Generator().manual_seed(seed)
+    m = (torch.ones(H, W, dtype=torch.bool) if mask is None
+         else torch.as_tensor(np.asarray(mask), dtype=torch.bool))
+    if m.shape != (H, W):
+        raise TorchSSSValueError(f"parity_inputs(): mask must have shape ({H}, {W}); got "
+                                 f"{tuple(m.shape)}")
+    valid = torch.nonzero(m.reshape(-1)).reshape(-1)
+    if len(valid) == 0:
+        raise TorchSSSValueError("parity_inputs(): mask must have at least one valid texel; "
+                                 "got none")
+    out = {}
+    if n_random > 0:
+        out["random"] = torch.rand(n_random, C, H, W, generator=g) * m
+    if n_impulses > 0:
+        pick = valid[torch.randperm(len(valid), generator=g)[:n_impulses]]
+        if len(pick) < n_impulses:
+            pick = pick.repeat((n_impulses + len(pick) - 1) // len(pick))[:n_impulses]
+        imp = torch.zeros(n_impulses, C, H * W)
+        imp[torch.arange(n_impulses), torch.arange(n_impulses) % C, pick] = 1.0
+        out["impulse"] = imp.view(n_impulses, C, H, W)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# onnxruntime
+
+
+def ort_session(path, threads: int | None = None):
+    """An onnxruntime ``InferenceSession`` on the CPU provider (``threads``: intra-op threads;
+    default: onnxruntime's choice)."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    if threads:
+        opts.intra_op_num_threads = int(threads)
+    opts.log_severity_level = 3
+    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+
+
+def run_onnx(session, E) -> np.ndarray:
+    """Run an exported transfer model: ``E`` ``(B, C, H, W)`` flux entering [W] -> ``(B, C, H, W)``
+    exitant radiant exitance [W mm^-2] (float32 numpy).
+
+    The input's shape is checked against the graph's before running, so a wrong texture size or
+    channel count gives ``TorchSSSValueError`` naming both shapes rather than an onnxruntime
+    stack trace.
+    """
+    x = np.ascontiguousarray(
+        E.detach().cpu().numpy() if isinstance(E, torch.Tensor) else np.asarray(E),
+        dtype=np.float32)
+    inp = session.get_inputs()[0]
+    want = list(inp.shape)
+    if x.ndim != len(want) or any(isinstance(w, int) and w != s
+                                  for w, s in zip(want, x.shape, strict=True)):
+        shown = ["batch" if not isinstance(w, int) else w for w in want]
+        raise TorchSSSValueError(
+            f"run_onnx(): E must have shape ({', '.join(map(str, shown))}) (batch, channels, H, "
+            f"W texels) for this model; got {tuple(x.shape)}")
+    return session.run(None, {inp.name: x})[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# sidecar
+
+
+def validate_sidecar(meta: dict, *, where: str = "sidecar") -> dict:
+    """Check a sidecar dict's keys and types; returns it. Raises ``TorchSSSValueError``."""
+    fn = "validate_sidecar"
+    if not isinstance(meta, dict):
+        raise TorchSSSValueError(f"{fn}(): {where} must be a JSON object; got "
+                                 f"{type(meta).__name__}")
+    missing = [k for k in _REQUIRED_KEYS if k not in meta]
+    if missing:
+        raise TorchSSSValueError(f"{fn}(): {where} must have keys {missing}; they are missing")
+    for k, t in _REQUIRED_KEYS.items():
+        if not isinstance(meta[k], t) or (t is int and isinstance(meta[k], bool)):
+            raise TorchSSSValueError(f"{fn}(): {where} key {k!r} must be "
+                                     f"{getattr(t, '__name__', t)}; got {meta[k]!r}")
+    if meta["format"] != SIDECAR_FORMAT:
+        raise TorchSSSValueError(f"{fn}(): {where} format must be {SIDECAR_FORMAT!r}; got "
+                                 f"{meta['format']!r}")
+    if meta["version"] != SIDECAR_VERSION:
+        raise TorchSSSValueError(f"{fn}(): {where} version must be {SIDECAR_VERSION}; got "
+                                 f"{meta['version']!r}")
+    ts = meta["texture_size"]
+    if len(ts) != 2 or not all(isinstance(v, int) and v > 0 for v in ts):
+        raise TorchSSSValueError(f"{fn}(): {where} texture_size must be [H, W] positive ints; "
+                                 f"got {ts!r}")
+    if meta["channels"] < 1:
+        raise TorchSSSValueError(f"{fn}(): {where} channels must be >= 1; got "
+                                 f"{meta['channels']!r}")
+    wl = meta["wavelengths_nm"]
+    if wl is not None and len(wl) != meta["channels"]:
+        raise TorchSSSValueError(f"{fn}(): {where} wavelengths_nm must have one entry per "
+                                 f"channel ({meta['channels']}); got {wl!r}")
+    for side in ("input", "output"):
+        s = meta[side]
+        if not isinstance(s.get("name"), str) or not isinstance(s.get("shape"), list):
+            raise TorchSSSValueError(f"{fn}(): {where} {side} must have 'name' and 'shape'; "
+                                     f"got {s!r}")
+        if s["shape"][1:] != [meta["channels"], *ts]:
+            raise TorchSSSValueError(f"{fn}(): {where} {side} shape must be [batch, "
+                                     f"{meta['channels']}, {ts[0]}, {ts[1]}]; got {s['shape']!r}")
+    p = meta["parity"]
+    for k in ("max_rel_err", "rel_l2_err", "tolerance"):
+        if not isinstance(p.get(k), (int, float)):
+            raise TorchSSSValueError(f"{fn}(): {where} parity must have a number {k!r}; got "
+                                     f"{p.get(k)!r}")
+    if not p["max_rel_err"] <= p["tolerance"]:
+        raise TorchSSSValueError(f"{fn}(): {where} parity max_rel_err must be <= tolerance "
+                                 f"{p['tolerance']}; got {p['max_rel_err']}")
+    return meta
+
+
+def read_sidecar(path, *, check_hash: bool = True) -> tuple[dict, Path]:
+    """Read and validate the sidecar of an exported model.
+
+    Args:
+        path: ``NAME.onnx`` or ``NAME.json``.
+        check_hash: also check that ``NAME.onnx``'s SHA-256 matches the sidecar.
+
+    Returns:
+        ``(sidecar dict, path of the .onnx)``.
+    """
+    fn = "read_sidecar"
+    p = Path(path)
+    js = p.with_suffix(".json")
+    if not js.is_file():
+        raise TorchSSSValueError(f"{fn}(): path must have a sidecar {str(js)!r} next to it; it "
+                                 f"does not exist")
+    try:
+        meta = json.loads(js.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise TorchSSSValueError(f"{fn}(): {str(js)!r} must be valid JSON; {exc}") from None
+    validate_sidecar(meta, where=repr(str(js)))
+    onnx_path = js.parent / meta["onnx_file"]
+    if not onnx_path.is_file():
+        raise TorchSSSValueError(f"{fn}(): the model {str(onnx_path)!r} named by {str(js)!r} "
+                                 f"must exist; it does not")
+    if check_hash and sha256_file(onnx_path) != meta["onnx_sha256"]:
+        raise TorchSSSValueError(f"{fn}(): {str(onnx_path)!r} must match the onnx_sha256 in "
+                                 f"{str(js)!r}; the file has changed since export")
+    return meta, onnx_path
+
+
+# ---------------------------------------------------------------------------------------------
+# export
+
+
+def _model_attr(model, *names):
+    for n in names:
+        v = getattr(model, n, None)
+        if v is not None:
+            return v
+    return None
+
+
+def _resolve_shape(model, example_input, texture_size, channels) -> tuple[int, int, int]:
+    fn = "export_onnx"
+    if example_input is not None:
+        if not isinstance(example_input, torch.Tensor) or example_input.ndim != 4:
+            raise ExportError(f"{fn}(): example_input must be a (B, C, H, W) tensor; got "
+                              f"{getattr(example_input, 'shape', type(example_input).__name__)}")
+        return tuple(int(s) for s in example_input.shape[1:])
+    if texture_size is None:
+        texture_size = _model_attr(model, "texture_size")
+    if channels is None:
+        channels = _model_attr(model, "channels", "n_channels", "C")
+    if texture_size is None or channels is None:
+        raise ExportError(f"{fn}(): example_input, or texture_size and channels, must be given "
+                          f"(the model has no texture_size/channels attributes); got "
+                          f"texture_size={texture_size!r}, channels={channels!r}")
+    H, W = (int(v) for v in texture_size)
+    return int(channels), H, W
+
+
+def _export_graph(model, x, path: str, opset: int, exporter: str) -> list[str]:
+    """Run the exporter; returns the warnings it raised (as text)."""
+    log = io.StringIO()
+    with warnings.catch_warnings(record=True) as caught, contextlib.redirect_stdout(log):
+        warnings.simplefilter("always")
+        try:
+            if exporter == "dynamo":
+                batch = torch.export.Dim("batch")
+                torch.onnx.export(model, (x,), path, dynamo=True, external_data=False,
+                                  opset_version=opset, input_names=[INPUT_NAME],
+                                  output_names=[OUTPUT_NAME], dynamic_shapes=({0: batch},),
+                                  verbose=False)
+            else:
+                torch.onnx.export(model, (x,), path, dynamo=False, opset_version=opset,
+                                  input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
+                                  dynamic_axes={INPUT_NAME: {0: "batch"},
+                                                OUTPUT_NAME: {0: "batch"}})
+        except Exception as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            cause = exc.__cause__
+            detail = f" (cause: {type(cause).__name__}: {str(cause).splitlines()[0][:300]})" \
+                if cause is not None and str(cause) else ""
+            raise ExportError(
+                f"export_onnx(): the model must be exportable by torch.export ({exporter} "
+                f"exporter); it failed: {first[:300]}{detail}. Data-dependent control flow "
+                f"(Python if/for on tensor values), torch.sparse and index_add in forward are "
+                f"the usual causes") from exc
+    return [str(w.message) for w in caught if issubclass(w.category, UserWarning)]
+
+
+def _check_single_file(tmpdir: Path, name: str) -> None:
+    import onnx
+    from onnx.external_data_helper import uses_external_data
+
+    extra = sorted(p.name for p in tmpdir.iterdir() if p.name != name)
+    if extra:
+        raise ExportError(f"export_onnx(): the export must be one self-contained .onnx file; "
+                          f"the exporter also wrote {extra}")
+    m = onnx.load(str(tmpdir / name), load_external_data=False)
+    ext = [t.name for t in m.graph.initializer if uses_external_data(t)]
+    if ext:
+        raise ExportError(f"export_onnx(): the export must hold its weights inline; "
+                          f"{len(ext)} initializers reference external data ({ext[:3]})")
+    onnx.checker.check_model(str(tmpdir / name))
+
+
+def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor | None = None,
+                texture_size=None, channels: int | None = None, wavelengths_nm=None,
+                mesh=None, mask=None, opset: int = DEFAULT_OPSET, tol: float = DEFAULT_TOL,
+                n_random: int = 3, n_impulses: int = 8, seed: int = 0,
+                exporter: str = "dynamo", metadata: dict | None = None,
+                threads: int | None = None) -> ExportResult:
+    """Export a transfer model to ``NAME.onnx`` + ``NAME.json``, verified in onnxruntime.
+
+    The model must follow the transfer contract: ``forward(E)`` with ``E`` ``(B, C, H, W)``
+    flux entering per texel [W] returning ``(B, C, H, W)`` exitant radiant exitance [W mm^-2].
+    It is exported in float32 (a copy is cast; the caller's model is untouched) in eval mode.
+
+    Args:
+        model: the module.
+        out_path: ``.../NAME.onnx``; the sidecar is ``.../NAME.json``.
+        example_input: a ``(B, C, H, W)`` tensor fixing C, H, W; or give ``texture_size``
+            ``(H, W)`` and ``channels`` (read from the model's attributes of those names when
+            omitted).
+        wavelengths_nm: one wavelength per channel (default: the model's ``wavelengths_nm``).
+        mesh: path of the mesh (with UVs) the texel grid belongs to; its SHA-256 goes in the
+            sidecar so a renderer can check it has the right mesh.
+        mask: ``(H, W)`` bool valid texels for the parity inputs (default: the model's ``mask``).
+        opset: ONNX opset (>= 17).
+        tol: the largest allowed ``max_rel_err`` (see :func:`relative_error`).
+        n_random, n_impulses, seed: the parity inputs (see :func:`parity_inputs`); run as two
+            batches of those sizes plus one batch-1 input, which exercises the dynamic batch axis.
+        exporter: ``"dynamo"`` (``torch.export``; the default and the supported path) or
+            ``"torchscript"`` (the legacy tracer, kept so its known failures can be tested).
+        metadata: extra JSON-able entries for the sidecar (under ``"metadata"``).
+        threads: onnxruntime intra-op threads for the check.
+
+    Returns:
+        :class:`ExportResult`.
+
+    Raises:
+        ExportError: the exporter failed or wrote more than one file.
+        ParityError: onnxruntime and torch differ by more than ``tol``; nothing is written under
+            the final names (an older export there stays as it was).
+    """
+    import onnxruntime
+
+    from torchsss import __version__
+
+    fn = "export_onnx"
+    if not isinstance(model, torch.nn.Module):
+        raise ExportError(f"{fn}(): model must be a torch.nn.Module; got {type(model).__name__}")
+    out = Path(out_path)
+    if out.suffix != ".onnx":
+        raise ExportError(f"{fn}(): out_path must end in .onnx; got {str(out_path)!r}")
+    if not (isinstance(opset, int) and opset >= 17):
+        raise ExportError(f"{fn}(): opset must be an int >= 17; got {opset!r}")
+    if exporter not in ("dynamo", "torchscript"):
+        raise ExportError(f"{fn}(): exporter must be 'dynamo' or 'torchscript'; got "
+                          f"{exporter!r}")
+    if not (isinstance(tol, (int, float)) and tol > 0):
+        raise ExportError(f"{fn}(): tol must be a number > 0; got {tol!r}")
+    C, H, W = _resolve_shape(model, example_input, texture_size, channels)
+    if wavelengths_nm is None:
+        wavelengths_nm = _model_attr(model, "wavelengths_nm")
+    if wavelengths_nm is not None:
+        wavelengths_nm = [float(v) for v in (wavelengths_nm.tolist() if hasattr(
+            wavelengths_nm, "tolist") else wavelengths_nm)]
+        if len(wavelengths_nm) != C:
+            raise ExportError(f"{fn}(): wavelengths_nm must have one entry per channel ({C}); "
+                              f"got {wavelengths_nm}")
+    if mask is None:
+        mask = _model_attr(model, "mask")
+        if isinstance(mask, torch.Tensor) and tuple(mask.shape) != (H, W):
+            mask = None
+    if isinstance(mask, torch.Tensor):
+        mask = mask.detach().cpu().numpy()
+    mesh_sha = None
+    if mesh is not None:
+        if not Path(mesh).is_file():
+            raise ExportError(f"{fn}(): mesh must name an existing file; got {str(mesh)!r}")
+        mesh_sha = sha256_file(mesh)
+
+    m = copy.deepcopy(model).float().eval()
+    x = (example_input.detach().float()[:1].clone() if example_input is not None
+         else torch.rand(1, C, H, W, generator=torch.Generator().manual_seed(seed)))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmpdir = Path(tempfile.mkdtemp(prefix=f".{out.stem}.", suffix=".export", dir=out.parent))
+    try:
+        tmp_onnx = tmpdir / out.name
+        t0 = time.perf_counter()
+        export_warnings = _export_graph(m, x, str(tmp_onnx), opset, exporter)
+        _check_single_file(tmpdir, out.name)
+        t1 = time.perf_counter()
+
+        # parity: the same inputs through eager torch and onnxruntime
+        sess = ort_session(tmp_onnx, threads)
+        inputs = {"example": x, **parity_inputs((C, H, W), mask=mask, n_random=n_random,
+                                                n_impulses=n_impulses, seed=seed + 1)}
+        per = {}
+        worst, worst_l2 = 0.0, 0.0
+        with torch.no_grad():
+            for name, inp in inputs.items():
+                ref = m(inp)
+                if tuple(ref.shape) != tuple(inp.shape):
+                    raise ExportError(f"{fn}(): model output must have the input's shape "
+                                      f"{tuple(inp.shape)}; got {tuple(ref.shape)}")
+                got = run_onnx(sess, inp)
+                e_max, e_l2 = relative_error(got, ref)
+                per[name] = {"batch": int(inp.shape[0]), "max_rel_err": e_max,
+                             "rel_l2_err": e_l2}
+                worst, worst_l2 = max(worst, e_max), max(worst_l2, e_l2)
+        t2 = time.perf_counter()
+        if not worst <= tol:
+            hint = [w for w in export_warnings if "duplicated" in w or "incorrect" in w]
+            raise ParityError(
+                f"{fn}(): onnxruntime must match torch within max_rel_err <= {tol:g}; got "
+                f"{worst:.3g} (" + ", ".join(f"{k}: {v['max_rel_err']:.3g}"
+                                             for k, v in per.items()) + ")"
+                + (f"; the exporter warned: {hint[0]}" if hint else "")
+                + f". Nothing was written to {str(out)!r}")
+        del sess
+        sidecar = {
+            "format": SIDECAR_FORMAT,
+            "version": SIDECAR_VERSION,
+            "onnx_file": out.name,
+            "onnx_sha256": sha256_file(tmp_onnx),
+            "onnx_bytes": tmp_onnx.stat().st_size,
+            "input": {"name": INPUT_NAME, "shape": ["batch", C, H, W], "dtype": "float32",
+                      "quantity": "flux entering the surface per texel, after the entry "
+                                  "Fresnel term", "unit": UNITS["input"]},
+            "output": {"name": OUTPUT_NAME, "shape": ["batch", C, H, W], "dtype": "float32",
+                       "quantity": "exitant radiant exitance per texel, before the exit "
+                                   "Fresnel term", "unit": UNITS["output"]},
+            "texture_size": [H, W],
+            "channels": C,
+            "wavelengths_nm": wavelengths_nm,
+            "units": dict(UNITS),
+            "texel_convention": "texel (i, j) centre at u = (j + 0.5) / W, v = 1 - (i + 0.5) / H",
+            "mesh_file": Path(mesh).name if mesh is not None else None,
+            "mesh_sha256": mesh_sha,
+            "torchsss_version": __version__,
+            "torch_version": torch.__version__,
+            "onnxruntime_version": onnxruntime.__version__,
+            "opset": opset,
+            "exporter": exporter,
+            "parity": {
+                "max_rel_err": worst,
+                "rel_l2_err": worst_l2,
+                "tolerance": float(tol),
+                "measure": "max over inputs and channels of max_hw |ort - torch| / "
+                           "max_hw |torch| (float32, CPUExecutionProvider)",
+                "inputs": per,
+                "seed": seed,
+            },
+            "export_s": round(t1 - t0, 3),
+            "verify_s": round(t2 - t1, 3),
+            "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        }
+        if metadata:
+            sidecar["metadata"] = metadata
+        validate_sidecar(sidecar)
+        js = out.with_suffix(".json")
+        write_json(tmpdir / js.name, sidecar)
+        # the .onnx first, then its sidecar: a sidecar never names a model that is not there
+        os.replace(tmp_onnx, out)
+        os.replace(tmpdir / js.name, js)
+        return ExportResult(onnx_path=out, sidecar_path=js, sidecar=sidecar)
+    finally:
+        shutil.rmtree(tmpdir, ignore_errors=True)
