@@ -12,7 +12,8 @@ function of two surface points it is a distribution. What a renderer needs of it
 over the entry point for a uniformly lit half-space, a BRDF (Hanrahan and Krueger 1993, the form
 Jensen 2001 eq. 7 reduces to for a half-space):
 
-    f^(1)(w_i, w_o) = alpha F_t(eta, w_i) F_t(eta, w_o) p(w_i' . w_o') / (eta^2 (|cos theta_i'| + |cos theta_o'|))
+    f^(1)(w_i, w_o) = alpha F_t(eta, w_i) F_t(eta, w_o) p(w_i' . w_o')
+                      / (eta^2 (|cos theta_i'| + |cos theta_o'|))
 
 with alpha = sigma_s/sigma_t the single-scattering albedo, w_i', w_o' the refracted propagation
 directions inside the medium, p the Henyey-Greenstein phase function (normalized over the

@@ -54,6 +54,44 @@ def _safe_sqrt(x: torch.Tensor) -> torch.Tensor:
     return torch.sqrt(x + torch.finfo(x.dtype).tiny)
 
 
+_SMALL = 1e-2  # below this sigma_tr * d the exponentials are evaluated by their series
+
+
+def _one_plus_x_exp(x: torch.Tensor) -> torch.Tensor:
+    """(1 + x) e^{-x}, with its series 1 - x^2/2 + x^3/3 - x^4/8 + x^5/30 - x^6/144 for x < 0.01.
+
+    The direct form's derivative -x e^{-x} is computed by autograd as e^{-x} - (1 + x) e^{-x},
+    which cancels to exactly 0 when x ~ 1e-154 (sigma_a = 0); the series keeps it exact, so
+    gradients with respect to sigma_a stay right at sigma_a = 0.
+    """
+    small = x < _SMALL
+    xs = torch.where(small, x, torch.zeros_like(x))
+    xe = torch.where(small, torch.ones_like(x), x)
+    series = 1.0 + xs * xs * (-0.5 + xs * (1.0 / 3.0 + xs * (-0.125 + xs * (1.0 / 30.0
+                                                                           - xs / 144.0))))
+    return torch.where(small, series, (1.0 + xe) * torch.exp(-xe))
+
+
+def _exp_over_d_diff(s: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """e^{-s a}/a - e^{-s b}/b for 0 < a <= b (b may be inf), accurate in value and gradient.
+
+    For s b < 0.01 the series (1/a - 1/b) + sum_{n>=2} (-s)^n (a^(n-1) - b^(n-1))/n! is used:
+    its linear term cancels exactly, which autograd cannot see in the direct form.
+    """
+    finite = torch.isfinite(b)
+    bf = torch.where(finite, b, a + 1.0)
+    small = finite & (s * bf < _SMALL)
+    s_se = torch.where(small, s, torch.zeros_like(s))
+    s_ex = torch.where(small, torch.ones_like(s), s)
+    series = 1.0 / a - 1.0 / bf
+    fact = 1.0
+    for n in range(2, 8):
+        fact *= n
+        series = series + (-s_se) ** n * (a ** (n - 1) - bf ** (n - 1)) / fact
+    far = torch.where(finite, torch.exp(-s_ex * bf) / bf, torch.zeros_like(bf))
+    return torch.where(small, series, torch.exp(-s_ex * a) / a - far)
+
+
 def _params(fn: str, r, sigma_a, sigma_s_prime, eta):
     t = common_float(fn, r=r, sigma_a=sigma_a, sigma_s_prime=sigma_s_prime, eta=eta)
     broadcast(fn, **t)
@@ -104,15 +142,14 @@ def _rd(r, geo: _Geometry, model: str) -> torch.Tensor:
     # distances to the real and virtual sources: d = sqrt(r^2 + z^2)
     d_r = torch.sqrt(r * r + geo.z_r**2)
     d_v = torch.sqrt(r * r + geo.z_v**2)
-    e_r = torch.exp(-s * d_r)
-    e_v = torch.exp(-s * d_v)
     # flux term z (1 + sigma_tr d) e^{-sigma_tr d} / d^3 of each source
-    flux = geo.z_r * (1.0 + s * d_r) * e_r / d_r**3 + geo.z_v * (1.0 + s * d_v) * e_v / d_v**3
+    flux = (geo.z_r * _one_plus_x_exp(s * d_r) / d_r**3
+            + geo.z_v * _one_plus_x_exp(s * d_v) / d_v**3)
     if model == "dipole":
         # R_d(r) = alpha'/(4 pi) [ ... ]   (Jensen 2001, corrected)
         return geo.alpha_prime / (4.0 * torch.pi) * flux
     # R(r) = alpha'^2/(4 pi) [ (C_phi/D)(e_r/d_r - e_v/d_v) + C_E flux ]   (d'Eon 2012)
-    fluence = e_r / d_r - e_v / d_v
+    fluence = _exp_over_d_diff(s, d_r, d_v)
     return geo.alpha_prime**2 / (4.0 * torch.pi) * (geo.C_phi / geo.D * fluence + geo.C_E * flux)
 
 
@@ -226,8 +263,7 @@ def dipole_rd_annulus(
         return torch.sqrt(r * r + z * z)
 
     def flux_part(z):  # int_lo^hi 2 pi r z (1 + s d) e^{-s d} / d^3 dr
-        a, b = d(r_lo, z), d(r_hi, z)
-        return 2.0 * torch.pi * z * (torch.exp(-s * a) / a - torch.exp(-s * b) / b)
+        return 2.0 * torch.pi * z * _exp_over_d_diff(s, d(r_lo, z), d(r_hi, z))
 
     flux = flux_part(geo.z_r) + flux_part(geo.z_v)
     if model == "dipole":
