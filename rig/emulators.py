@@ -156,7 +156,7 @@ class SerialEmulator:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
-    # -- link -------------------------------------------------------------------------------------
+    # -- link --
     @property
     def port(self) -> str:
         return self.link or self.pts
@@ -212,7 +212,7 @@ class SerialEmulator:
         with contextlib.suppress(OSError):
             os.write(self._master, data)
 
-    # -- loop -------------------------------------------------------------------------------------
+    # -- loop --
     def _run(self) -> None:
         buf = bytearray()
         while not self._stop.is_set():

@@ -84,7 +84,7 @@ class LaserProjector:
     def open_serial(cls, port: str, baudrate: int = 115200, **kw) -> LaserProjector:
         return cls(SerialTransport(port, baudrate), **kw)
 
-    # -- plumbing -------------------------------------------------------------------------------
+    # -- plumbing --
     def _forget(self) -> None:
         self.emitting = self.wavelength_nm = self.power_mw = self.shutter_open = None
 
@@ -125,7 +125,13 @@ class LaserProjector:
             self.shutter_open = False
         return ok
 
-    # -- session --------------------------------------------------------------------------------
+    # -- session --
+    def identify(self) -> str:
+        """``VER`` with the sync id; changes nothing on the device. Returns the version."""
+        self.client.resync()
+        self.version = self._request("VER", safety_check=False).data
+        return self.version
+
     def connect(self) -> str:
         """Identify the device, put it in a safe state and arm its watchdog; returns ``VER``.
 
@@ -165,7 +171,7 @@ class LaserProjector:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    # -- commands -------------------------------------------------------------------------------
+    # -- commands --
     def ping(self) -> str:
         """Feed the watchdog; raises LaserSafetyError after a trip. Returns the warning flag."""
         return self._request("PING").warn

@@ -39,7 +39,8 @@ class SerialTransport(Transport):
     """A serial port through pyserial (8-N-1, no flow control, like Zaber ASCII and grbl).
 
     Args:
-        port: device path (``/dev/ttyUSB0``; the emulators' symlinks) or a pyserial URL.
+        port: device path (``/dev/ttyUSB0``; the emulators' symlinks) or a pyserial URL. Opened
+            exclusively (``flock``): a second program cannot talk to a device in use.
         baudrate: line speed; ignored by pseudo-terminals.
         slice_s: the granularity of reads: ``readline`` polls in slices this long.
     """
@@ -66,7 +67,8 @@ class SerialTransport(Transport):
         try:
             self._ser = serial.serial_for_url(self.port, baudrate=self.baudrate,
                                               timeout=self.slice_s,
-                                              write_timeout=self.write_timeout_s)
+                                              write_timeout=self.write_timeout_s,
+                                              exclusive=True)
         except (serial.SerialException, ValueError) as exc:
             raise OSError(f"could not open {self.port}: {exc}") from exc
 

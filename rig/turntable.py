@@ -74,7 +74,7 @@ class Turntable:
     def steps_to_deg(self, steps: int) -> float:
         return steps * 360.0 / self.steps_per_rev
 
-    # -- commands -------------------------------------------------------------------------------
+    # -- commands --
     def position_steps(self) -> tuple[int, bool]:
         """``(steps, busy)`` from ``POS?``."""
         rep = self._request("POS?")

@@ -1,0 +1,275 @@
+"""The ``rig`` command line: emulate, capture, status, home, estop, verify.
+
+User errors (a bad configuration, a session folder that does not fit) print one line
+``rig <command>: error: ...`` and exit with status 2; device failures exit with status 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+
+from .errors import ConfigError, DeviceError, RigError, RigValueError
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, turned into an exception so every ``finally`` (laser off) runs."""
+
+
+def _on_sigterm(signum, frame):
+    raise _Terminated()
+
+
+def _parse_faults(spec: str) -> dict:
+    rates = {}
+    for item in filter(None, (s.strip() for s in spec.split(","))):
+        kind, sep, rate = item.partition("=")
+        if not sep:
+            raise RigValueError(f"--faults must read kind=rate[,kind=rate...]; got {item!r}")
+        try:
+            rates[kind] = float(rate)
+        except ValueError:
+            msg = f"--faults: rate of {kind} must be a number; got {rate!r}"
+            raise RigValueError(msg) from None
+    return rates
+
+
+EXAMPLE_PLAN = """
+[plan]
+angle_count = 4
+wavelengths_nm = [635, 532, 476]
+grid_x = [512, 3584, 8]
+grid_y = [512, 3584, 8]
+exposures_ms = [1.0, 8.0, 64.0]
+power_mw = 5.0
+dark_frames = true
+
+[session]
+compression = "zip"
+fsync = true
+min_free_mb = 256
+"""
+
+
+def cmd_emulate(args) -> int:
+    from .emulators import EmulatorSet
+
+    emu = EmulatorSet(args.dir, rates=_parse_faults(args.faults), seed=args.seed,
+                      steps_per_rev=args.steps_per_rev, speed_deg_s=args.speed_deg_s,
+                      watchdog_ms=args.watchdog_ms)
+    with emu:
+        print(f"projector: {emu.projector.port} -> {emu.projector.pts}")
+        print(f"turntable: {emu.turntable.port} -> {emu.turntable.pts}")
+        print(f"scene:     {emu.scene.path}")
+        if args.write_config:
+            from ._atomic import write_text_atomic
+
+            write_text_atomic(args.write_config, emu.config_text() + EXAMPLE_PLAN)
+            print(f"config:    {args.write_config}")
+        print("emulating; Ctrl-C to stop", flush=True)
+        t_end = time.monotonic() + args.seconds if args.seconds else None
+        try:
+            while t_end is None or time.monotonic() < t_end:
+                time.sleep(0.2)
+        except KeyboardInterrupt:
+            pass
+        trips = emu.projector.watchdog_trips
+        faults = dict(emu.projector.faults.applied + emu.turntable.faults.applied)
+        print(f"stopped; watchdog trips {trips}, faults injected {faults}")
+    return 0
+
+
+def cmd_capture(args) -> int:
+    from .config import load_config
+    from .plan import Plan
+    from .session import Session
+
+    cfg = load_config(args.config)
+    if args.dry_run:
+        plan = Plan(cfg.plan)
+        print(plan.describe(cfg.camera, cfg.turntable))
+        n = len(plan)
+        show = list(range(min(n, 4))) + ([n - 1] if n > 4 else [])
+        for i in show:
+            s = plan.spec(i)
+            print(f"  frame {s.index}: {s.kind} angle {s.angle_deg:g} deg, "
+                  + (f"{s.wavelength_nm} nm at ({s.x}, {s.y}), " if s.kind == "light" else "")
+                  + f"exposure {s.exposure_ms:g} ms")
+        return 0
+    if args.out is None:
+        raise RigValueError("--out SESSION is needed (except with --dry-run)")
+    session = Session(args.out, cfg, resume=args.resume, progress=not args.no_progress)
+    summary = session.run()
+    print(f"rig capture: {summary['captured']} frames captured "
+          f"({summary['done_before']} were already done) in {summary['elapsed_s']:.1f} s, "
+          f"{summary['fps']:.1f} fps; {summary['faults']} faults recovered, "
+          f"{summary['pauses']} pauses")
+    return 0
+
+
+def _devices(args, *, turntable: bool = True):
+    from .config import load_config
+    from .projector import LaserProjector
+    from .turntable import Turntable
+
+    cfg = load_config(args.config)
+    p, t = cfg.projector, cfg.turntable
+    try:
+        proj = LaserProjector.open_serial(p.port, p.baudrate, timeout_s=p.timeout_s,
+                                          retries=p.retries, watchdog_ms=p.watchdog_ms)
+        tt = None
+        if turntable:
+            tt = Turntable.open_serial(t.port, t.baudrate, steps_per_rev=t.steps_per_rev,
+                                       timeout_s=t.timeout_s, retries=t.retries,
+                                       poll_interval_s=t.poll_interval_s,
+                                       move_timeout_s=t.move_timeout_s)
+    except OSError as exc:
+        raise DeviceError(str(exc)) from None
+    return proj, tt
+
+
+def cmd_status(args) -> int:
+    proj, tt = _devices(args)
+    with proj, tt:
+        ver = proj.identify()  # read-only: a latched watchdog warning stays visible
+        st = proj.status()
+        tver = tt.connect()
+        steps, busy = tt.position_steps()
+        out = {"projector": {"version": ver, **st.__dict__},
+               "turntable": {"version": tver, "steps": steps,
+                             "angle_deg": tt.steps_to_deg(steps), "busy": busy,
+                             "homed": bool(tt.homed), "steps_per_rev": tt.steps_per_rev}}
+    if args.json:
+        json.dump(out, sys.stdout, indent=2)
+        print()
+    else:
+        p, t = out["projector"], out["turntable"]
+        print(f"projector  {p['version']}: laser {'ON' if p['emitting'] else 'off'}, "
+              f"{p['wavelength_nm']} nm, {p['power_mw']:.2f} mW, shutter "
+              f"{'open' if p['shutter_open'] else 'closed'}, galvo ({p['x']}, {p['y']}), "
+              f"watchdog {p['watchdog_ms']} ms, e-stop {'LATCHED' if p['estop'] else 'clear'}, "
+              f"warning {p['warn']}")
+        print(f"turntable  {t['version']}: {t['angle_deg']:.3f} deg ({t['steps']} of "
+              f"{t['steps_per_rev']} steps), {'busy' if t['busy'] else 'idle'}, "
+              f"{'homed' if t['homed'] else 'NOT homed'}")
+    return 0
+
+
+def cmd_home(args) -> int:
+    proj, tt = _devices(args)
+    with proj, tt:
+        proj.connect()  # laser off, shutter closed while the table turns
+        tt.connect()
+        tt.home()
+        print(f"turntable homed: {tt.position_deg():.3f} deg")
+    return 0
+
+
+def cmd_estop(args) -> int:
+    proj, _ = _devices(args, turntable=False)
+    with proj:
+        if args.reset:
+            proj.client.resync()
+            proj.reset_estop()
+            proj.connect()
+            print("emergency stop cleared; laser off, shutter closed")
+        else:
+            proj.emergency_stop()
+            print("EMERGENCY STOP: laser off, shutter closed, latched (clear: rig estop --reset)")
+    return 0
+
+
+def cmd_verify(args) -> int:
+    from .session import verify_session
+
+    rep = verify_session(args.session, read_frames=not args.no_read)
+    if args.json:
+        json.dump(rep, sys.stdout, indent=2)
+        print()
+    else:
+        print(f"{args.session}: {rep['frames']} planned, {rep['manifest_lines']} in the manifest, "
+              f"{rep['missing']} missing, {rep['duplicated']} duplicated, "
+              f"{len(rep['bad_files'])} bad files" + ("" if args.no_read else " (all read back)"))
+        for b in rep["bad_files"][:20]:
+            print(f"  bad: {b}")
+    return 0 if rep["ok"] else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="rig", description="Drive the acquisition rig (laser "
+                                 "projector, turntable, HDR camera) and record capture sessions.")
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("emulate", help="run emulated devices on pseudo-terminals")
+    p.add_argument("--dir", default="rig-emulators", help="folder for the port links and scene")
+    p.add_argument("--faults", default="", help="random faults, e.g. garble=0.01,late=0.005 "
+                   "(lose, drop_bytes, garble, late, refuse, silent, disconnect)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps-per-rev", type=int, default=36000)
+    p.add_argument("--speed-deg-s", type=float, default=90.0)
+    p.add_argument("--watchdog-ms", type=int, default=5000, help="power-up watchdog")
+    p.add_argument("--write-config", metavar="PATH", help="write a ready rig.toml for these ports")
+    p.add_argument("--seconds", type=float, default=0.0, help="stop after this long (0: never)")
+    p.set_defaults(func=cmd_emulate)
+
+    p = sub.add_parser("capture", help="run (or resume) a capture session")
+    p.add_argument("--config", required=True, help="rig.toml")
+    p.add_argument("--out", help="session folder")
+    p.add_argument("--dry-run", action="store_true", help="print the plan, frame count, duration")
+    p.add_argument("--resume", action="store_true", help="continue an existing session")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_capture)
+
+    for name, fn, text in (("status", cmd_status, "print the projector's and turntable's state"),
+                           ("home", cmd_home, "home the turntable (laser off)")):
+        p = sub.add_parser(name, help=text)
+        p.add_argument("--config", required=True)
+        if name == "status":
+            p.add_argument("--json", action="store_true")
+        p.set_defaults(func=fn)
+
+    p = sub.add_parser("estop", help="emergency stop (or clear it with --reset)")
+    p.add_argument("--config", required=True)
+    p.add_argument("--reset", action="store_true")
+    p.set_defaults(func=cmd_estop)
+
+    p = sub.add_parser("verify", help="check a session: manifest complete, every EXR reads back")
+    p.add_argument("session")
+    p.add_argument("--no-read", action="store_true", help="check the manifest only")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_verify)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    if not getattr(args, "func", None):
+        ap.print_help(sys.stderr)
+        return 2
+    old = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return int(args.func(args) or 0)
+    except (ConfigError, RigValueError, FileNotFoundError) as exc:
+        print(f"rig {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except DeviceError as exc:
+        print(f"rig {args.command}: device error: {exc}", file=sys.stderr)
+        return 1
+    except RigError as exc:
+        print(f"rig {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"\nrig {args.command}: stopped (laser off)"
+              + ("; continue with --resume" if args.command == "capture" else ""),
+              file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,597 @@
+"""Capture sessions: run a plan against the rig, one EXR per frame plus an append-only manifest.
+
+Session folder (see docs/rig.md)::
+
+    SESSION/
+      session.json      format, plan summary, frame count, the plan's identity (checked on resume)
+      rig.toml          the configuration the session was started with
+      calibration/      copies of the files named in session.calibration
+      manifest.jsonl    one JSON line per *finished* frame, appended after its EXR is in place
+      events.jsonl      faults, recoveries, pauses, starts and stops
+      frames/NNNN/IIIIIIII.exr   frame I (10,000 per folder)
+      tmp/              frames being written (emptied on start)
+
+A frame is finished when its manifest line is complete. The EXR is renamed into place before the
+line is appended, so after a kill -9 at any instant a frame either has its line (and its file) or
+is taken again, and its file is replaced atomically: nothing is lost and nothing is repeated.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from . import frames as frameio
+from ._atomic import fsync_path, write_text_atomic
+from .camera import EmulatedCamera, GenICamCamera
+from .config import RigConfig
+from .errors import CameraError, DeviceError, DeviceRefused, RigError
+from .plan import Plan, Unit, format_duration
+from .projector import LaserProjector
+from .turntable import Turntable
+
+SESSION_FORMAT = "rig-session/1"
+FRAMES_PER_DIR = 10000
+
+
+class SessionError(RigError):
+    """A session that cannot start or go on (bad folder, fatal device state, too many faults)."""
+
+
+class ManifestError(SessionError):
+    """A manifest that does not match its plan (a duplicate or out-of-range frame)."""
+
+
+# -- manifest --
+class Manifest:
+    """Append-only JSON lines, one per finished frame, each starting ``{"i":<index>,``.
+
+    Loading reads only the indices (fast at 10**6 lines) and cuts off a torn last line (a kill
+    during the append); appending writes one line with one ``write`` on an ``O_APPEND`` file and
+    cuts the file back if the write fails (a full disk), so the file only ever holds whole lines.
+    """
+
+    def __init__(self, path: str | os.PathLike, n_frames: int, *, fsync: bool = True):
+        self.path = Path(path)
+        self.n_frames = int(n_frames)
+        self.fsync = fsync
+        self._fd = -1
+
+    def load(self) -> np.ndarray:
+        """The done-bitmap ``(n_frames,)`` bool. Repairs a torn tail."""
+        done = np.zeros(self.n_frames, dtype=bool)
+        if not self.path.exists():
+            self.path.touch()
+            return done
+        raw = self.path.read_bytes()
+        end = raw.rfind(b"\n") + 1
+        if end < len(raw):
+            with open(self.path, "r+b") as f:
+                f.truncate(end)
+        idx = self.indices(raw[:end])
+        if idx.size:
+            if idx.min() < 0 or idx.max() >= self.n_frames:
+                raise ManifestError(f"{self.path}: frame index out of the plan's range")
+            counts = np.bincount(idx, minlength=self.n_frames)
+            if counts.max() > 1:
+                raise ManifestError(f"{self.path}: frame {int(counts.argmax())} is listed "
+                                    f"{int(counts.max())} times")
+            done[idx] = True
+        return done
+
+    @staticmethod
+    def indices(raw: bytes) -> np.ndarray:
+        out = []
+        for line in raw.split(b"\n"):
+            if not line:
+                continue
+            if not line.startswith(b'{"i":'):
+                raise ManifestError(f"manifest line does not start with {{\"i\": {line[:40]!r}")
+            out.append(int(line[5:line.index(b",")]))
+        return np.asarray(out, dtype=np.int64)
+
+    @staticmethod
+    def records(path: str | os.PathLike):
+        with open(path, "rb") as f:
+            for line in f:
+                if line.endswith(b"\n"):
+                    yield json.loads(line)
+
+    def open(self) -> None:
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+    def append(self, records: list[dict]) -> None:
+        """Append whole lines for ``records`` in one write (then fsync if configured)."""
+        line = "".join(json.dumps(r, separators=(",", ":")) + "\n" for r in records).encode()
+        size = os.fstat(self._fd).st_size
+        try:
+            n = os.write(self._fd, line)
+            if n != len(line):
+                raise OSError(errno.ENOSPC, f"short write to {self.path}")
+            if self.fsync:
+                os.fsync(self._fd)
+        except OSError:
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._fd, size)
+            raise
+
+
+# -- devices --
+class Rig:
+    """The projector, turntable and camera of a configuration, connected and closed together."""
+
+    def __init__(self, projector: LaserProjector, turntable: Turntable, camera):
+        self.projector, self.turntable, self.camera = projector, turntable, camera
+
+    @classmethod
+    def from_config(cls, cfg: RigConfig) -> Rig:
+        p, t, c = cfg.projector, cfg.turntable, cfg.camera
+        projector = LaserProjector.open_serial(p.port, p.baudrate, timeout_s=p.timeout_s,
+                                               retries=p.retries, watchdog_ms=p.watchdog_ms,
+                                               max_power_mw=p.max_power_mw)
+        try:
+            turntable = Turntable.open_serial(
+                t.port, t.baudrate, steps_per_rev=t.steps_per_rev, timeout_s=t.timeout_s,
+                retries=t.retries, poll_interval_s=t.poll_interval_s,
+                move_timeout_s=t.move_timeout_s)
+        except BaseException:
+            projector.close()
+            raise
+        if c.kind == "emulated":
+            camera = EmulatedCamera(c.scene, width=c.width, height=c.height,
+                                    saturation=c.saturation, frame_rate_hz=c.frame_rate_hz,
+                                    pace=c.pace, drop_rate=c.drop_rate, seed=c.seed)
+        else:
+            camera = GenICamCamera(c.cti, serial_number=c.serial_number, width=c.width,
+                                   height=c.height, pixel_format=c.pixel_format,
+                                   trigger_source=c.trigger_source)
+        return cls(projector, turntable, camera)
+
+    def connect(self, *, reopen: bool = False) -> None:
+        if reopen:
+            self.projector.transport.reopen()
+            self.turntable.transport.reopen()
+            with contextlib.suppress(Exception):
+                self.camera.close()
+        self.projector.connect()
+        self.turntable.connect()
+        self.camera.open()
+
+    def close(self) -> None:
+        try:
+            self.projector.close()  # laser off, shutter closed
+        finally:
+            try:
+                self.turntable.close()
+            finally:
+                with contextlib.suppress(Exception):
+                    self.camera.close()
+
+
+# -- progress --
+class Progress:
+    """A one-line progress bar: frames, frames per second (last ~10 s) and time left."""
+
+    def __init__(self, total: int, done: int, stream=sys.stderr, *, interval_s: float = 0.5):
+        self.total, self.done, self.stream = total, done, stream
+        self.interval_s = interval_s
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+        self._hist: list[tuple[float, int]] = [(time.monotonic(), done)]
+        self._last = 0.0
+
+    def fps(self) -> float:
+        t0, n0 = self._hist[0]
+        t1, n1 = self._hist[-1]
+        return (n1 - n0) / (t1 - t0) if t1 > t0 else 0.0
+
+    def line(self) -> str:
+        fps = self.fps()
+        left = (self.total - self.done) / fps if fps > 0 else float("nan")
+        frac = self.done / self.total if self.total else 1.0
+        bar = "#" * int(frac * 30)
+        eta = format_duration(left) if left == left else "?"
+        return (f"[{bar:<30}] {self.done}/{self.total} {100 * frac:5.1f}% "
+                f"{fps:6.1f} fps  ETA {eta}")
+
+    def update(self, done: int, *, force: bool = False) -> None:
+        self.done = done
+        now = time.monotonic()
+        self._hist.append((now, done))
+        while len(self._hist) > 2 and now - self._hist[0][0] > 10.0:
+            self._hist.pop(0)
+        interval = self.interval_s if self.tty else max(self.interval_s, 10.0)
+        if force or now - self._last >= interval:
+            self._last = now
+            end = "\r" if self.tty else "\n"
+            self.stream.write(self.line() + end)
+            self.stream.flush()
+
+    def close(self) -> None:
+        self.update(self.done, force=True)
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+# -- the session --
+def _frame_relpath(i: int) -> str:
+    return f"frames/{i // FRAMES_PER_DIR:04d}/{i:08d}.exr"
+
+
+class Session:
+    """Run (or resume) a capture plan into a session folder.
+
+    Args:
+        folder: the session folder (created, or resumed with ``resume=True``).
+        config: the checked configuration.
+        resume: continue an existing session; without it an existing session is an error.
+        rig: devices to use (default: built from ``config`` with :meth:`Rig.from_config`).
+        stream: where the progress bar and operator messages go.
+    """
+
+    def __init__(self, folder, config: RigConfig, *, resume: bool = False, rig: Rig | None = None,
+                 stream=sys.stderr, progress: bool = True):
+        self.folder = Path(folder)
+        self.cfg = config
+        self.plan = Plan(config.plan)
+        self.resume = resume
+        self.rig = rig
+        self._own_rig = rig is None
+        self.stream = stream
+        self.show_progress = progress
+        self.manifest = Manifest(self.folder / "manifest.jsonl", len(self.plan),
+                                 fsync=config.session.fsync)
+        # Hooks (tests replace them to simulate a full disk).
+        self.disk_free = lambda: shutil.disk_usage(self.folder).free
+        self.write_frame = frameio.write_frame
+        self.done: np.ndarray | None = None
+        self.failures = 0
+        self.stats = {"captured": 0, "faults": 0, "pauses": 0, "recoveries": 0}
+        self._connected = False
+        self._angle_at: int | None = None
+        self._lock_fd = -1
+        self._events = None
+        self._dirs: set[str] = set()
+        self.session_id = ""
+
+    # -- folder --
+    def _say(self, msg: str) -> None:
+        self.stream.write(msg + "\n")
+        self.stream.flush()
+
+    def _log(self, kind: str, **fields) -> None:
+        if self._events is not None:
+            rec = {"t": round(time.time(), 6), "event": kind, **fields}
+            self._events.write(json.dumps(rec) + "\n")
+            self._events.flush()
+
+    def _identity(self) -> str:
+        return hashlib.sha256(self.cfg.plan_identity().encode()).hexdigest()
+
+    def _prepare(self) -> None:
+        f = self.folder
+        meta_path = f / "session.json"
+        if meta_path.exists():
+            if not self.resume:
+                raise SessionError(f"{f} already holds a session; pass --resume to continue it")
+            meta = json.loads(meta_path.read_text())
+            if meta.get("format") != SESSION_FORMAT:
+                raise SessionError(f"{meta_path}: not a {SESSION_FORMAT} session")
+            if meta.get("plan_identity") != self._identity():
+                raise SessionError(f"the plan in {self.cfg.path or 'the configuration'} differs "
+                                   f"from the one {f} was started with (see {f}/rig.toml)")
+            self.session_id = meta["session_id"]
+        else:
+            if f.exists() and any(f.iterdir()):
+                raise SessionError(f"{f} exists, is not empty and holds no session")
+            f.mkdir(parents=True, exist_ok=True)
+            self.session_id = uuid.uuid4().hex[:12]
+            calib = f / "calibration"
+            calib.mkdir(exist_ok=True)
+            for src in self.cfg.session.calibration:
+                try:
+                    shutil.copy2(src, calib / Path(src).name)
+                except OSError as exc:
+                    raise SessionError(f"cannot copy calibration file {src}: {exc}") from None
+            write_text_atomic(f / "rig.toml", self.cfg.text)
+            c = self.cfg.camera
+            meta = {"format": SESSION_FORMAT, "session_id": self.session_id,
+                    "created_unix": f"{time.time():.6f}", "frames": len(self.plan),
+                    "plan_identity": self._identity(),
+                    "plan": json.loads(self.cfg.plan_identity()),
+                    "camera": {"kind": c.kind, "width": c.width, "height": c.height},
+                    "frame_channels": ["Y"], "units": "counts (linear)",
+                    "manifest": "manifest.jsonl", "frames_per_dir": FRAMES_PER_DIR}
+            write_text_atomic(meta_path, json.dumps(meta, indent=2) + "\n")
+        self._lock_fd = os.open(f / "session.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(self._lock_fd)
+            self._lock_fd = -1
+            raise SessionError(f"another rig capture is writing {f}") from None
+        tmp = f / "tmp"
+        if tmp.exists():
+            shutil.rmtree(tmp)  # half-written frames of a killed run
+        tmp.mkdir()
+        self.done = self.manifest.load()
+        self.manifest.open()
+        self._events = open(f / "events.jsonl", "a", encoding="utf-8")
+
+    def _release(self) -> None:
+        self.manifest.close()
+        if self._events is not None:
+            self._events.close()
+            self._events = None
+        if self._lock_fd >= 0:
+            os.close(self._lock_fd)
+            self._lock_fd = -1
+
+    # -- devices --
+    def _connect(self) -> None:
+        if self.rig is None:
+            try:
+                self.rig = Rig.from_config(self.cfg)
+            except OSError as exc:
+                raise DeviceError(f"cannot open the devices: {exc}") from exc
+            self.rig.connect()
+        else:
+            try:
+                self.rig.connect(reopen=self._had_connection)
+            except OSError as exc:
+                raise DeviceError(f"cannot reopen the devices: {exc}") from exc
+        self._had_connection = True
+        if not self.rig.turntable.homed:
+            self.rig.turntable.home()
+            self._log("homed")
+        self._connected = True
+        self._angle_at = None
+
+    _had_connection = False
+
+    def _dark(self) -> None:
+        p = self.rig.projector
+        if p.emitting is not False:
+            p.laser_off()
+        if p.shutter_open is not False:
+            p.close_shutter()
+
+    def _light(self, wavelength_nm: int) -> None:
+        p = self.rig.projector
+        if p.wavelength_nm != wavelength_nm:
+            p.select_laser(wavelength_nm)
+        if p.power_mw != round(self.cfg.plan.power_mw, 2):
+            p.set_power(self.cfg.plan.power_mw)
+        if p.shutter_open is not True:
+            p.open_shutter()
+        if p.emitting is not True:
+            p.laser_on()
+
+    def _capture(self, unit: Unit, todo: list[int]) -> list:
+        rig = self.rig
+        angle = self.plan.angles[unit.angle_index]
+        if self._angle_at != unit.angle_index:
+            self._dark()  # no beam sweeping over the object while it turns
+            rig.turntable.move_abs(angle)
+            self._angle_at = unit.angle_index
+        steps = rig.turntable.deg_to_steps(angle) % rig.turntable.steps_per_rev
+        if unit.kind == "dark":
+            self._dark()
+        else:
+            self._light(self.plan.wavelengths[unit.wavelength_index])
+            x, y = self.plan.points[unit.point_index]
+            rig.projector.move(x, y)
+            if self.cfg.plan.settle_ms:
+                time.sleep(self.cfg.plan.settle_ms / 1000.0)
+        out = []
+        for i in todo:
+            spec = self.plan.spec(i)
+            t0 = time.time()
+            frame = rig.camera.grab(spec.exposure_ms, self.cfg.camera.fetch_timeout_s)
+            out.append((spec, frame, t0, time.time(), steps))
+        if unit.kind == "light":
+            rig.projector.ping()  # raises LaserSafetyError if the beam went off meanwhile
+        return out
+
+    def _fault(self, exc: Exception) -> None:
+        self.failures += 1
+        self.stats["faults"] += 1
+        self._connected = False
+        self._angle_at = None
+        self._log("fault", error=f"{type(exc).__name__}: {exc}", consecutive=self.failures)
+        if self.rig is not None:
+            self.rig.projector.make_safe()
+        limit = self.cfg.session.max_consecutive_failures
+        if self.failures > limit:
+            raise SessionError(f"stopped after {self.failures} consecutive failures (laser off); "
+                               f"last: {exc}. Fix the cause, then run again with --resume")
+        if self.failures >= 3:
+            self._say(f"rig capture: fault {self.failures}/{limit}: {exc}")
+        time.sleep(min(0.05 * 2 ** (self.failures - 1), 2.0))
+
+    def _run_unit(self, unit: Unit, todo: list[int]) -> list:
+        while True:
+            try:
+                if not self._connected:
+                    self._connect()
+                    if self.failures:
+                        self.stats["recoveries"] += 1
+                        self._log("reconnected")
+                caps = self._capture(unit, todo)
+                self.failures = 0
+                return caps
+            except DeviceRefused as exc:
+                if exc.reason == "ESTOP":
+                    self._log("estop", error=str(exc))
+                    raise SessionError("the projector's emergency stop is latched; make the rig "
+                                       "safe, run `rig estop --reset`, then resume") from exc
+                self._fault(exc)
+            except (DeviceError, CameraError) as exc:
+                self._fault(exc)
+
+    # -- storage --
+    def _need_bytes(self) -> float:
+        return self.cfg.session.min_free_mb * 1e6
+
+    def _pause(self, why: str, frame_index: int) -> None:
+        self.stats["pauses"] += 1
+        if self.rig is not None:
+            self.rig.projector.make_safe()
+        self._connected = False  # re-establish the laser state after the pause
+        free = self.disk_free()
+        self._log("pause", reason=why, free_bytes=int(free), frame=frame_index)
+        self._say(f"\nrig capture: PAUSED, disk full ({why}): {free / 1e6:.0f} MB free in "
+                  f"{self.folder}, {self.cfg.session.min_free_mb:g} MB needed. The laser is off "
+                  f"and nothing was lost; frame {frame_index} is written as soon as there is room "
+                  f"(checking every {self.cfg.session.pause_poll_s:g} s). Free space, or press "
+                  f"Ctrl-C and continue later with --resume.")
+        while True:
+            time.sleep(self.cfg.session.pause_poll_s)
+            if self.disk_free() >= self._need_bytes():
+                break
+        self._log("resume after pause", frame=frame_index)
+        self._say("rig capture: disk space is back, continuing")
+
+    def _is_disk_full(self, exc: BaseException) -> bool:
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        # OpenEXR reports write failures as RuntimeError; judge by the space left.
+        return isinstance(exc, RuntimeError) and self.disk_free() < max(self._need_bytes(), 64e6)
+
+    def _record(self, spec, frame, t0: float, t1: float, steps: int):
+        rel = _frame_relpath(spec.index)
+        d = os.path.dirname(rel)
+        if d not in self._dirs:
+            (self.folder / d).mkdir(parents=True, exist_ok=True)
+            self._dirs.add(d)
+        data = frame.data
+        sat_frac = float(np.count_nonzero(data >= frame.saturation)) / data.size
+        angle_deg = steps * 360.0 / self.cfg.turntable.steps_per_rev
+        attrs = {
+            "session_id": self.session_id, "frame_index": spec.index, "kind": spec.kind,
+            "galvo_x": spec.x, "galvo_y": spec.y, "wavelength_nm": spec.wavelength_nm,
+            "power_mw": float(self.cfg.plan.power_mw) if spec.kind == "light" else 0.0,
+            "angle_deg": angle_deg, "angle_steps": steps, "exposure_ms": spec.exposure_ms,
+            "exposure_ms_actual": float(frame.exposure_ms), "saturation": float(frame.saturation),
+            "saturated_fraction": sat_frac, "t_start_unix": f"{t0:.6f}",
+            "t_end_unix": f"{t1:.6f}",
+            "time_start_utc": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t0))
+            + f".{int((t0 % 1) * 1e6):06d}Z",
+            "camera_timestamp_ns": str(frame.device_timestamp_ns or ""), "units": "counts",
+        }
+        record = {"i": spec.index, "file": rel, "kind": spec.kind, "angle_deg": angle_deg,
+                  "x": spec.x, "y": spec.y, "wavelength_nm": spec.wavelength_nm,
+                  "exposure_ms": spec.exposure_ms, "t0": round(t0, 6), "t1": round(t1, 6),
+                  "saturated_fraction": round(sat_frac, 6),
+                  "crc32": frameio.pixels_crc32(data)}
+        return self.folder / rel, data, attrs, record
+
+    def _store_unit(self, caps: list) -> None:
+        """Write a unit's frames, then their manifest lines in one append (group commit: one
+        folder fsync and one manifest fsync per unit)."""
+        items = [self._record(*cap) for cap in caps]
+        fsync = self.cfg.session.fsync
+        while True:
+            if self.disk_free() < self._need_bytes():
+                self._pause("below session.min_free_mb", items[0][3]["i"])
+                continue
+            try:
+                for path, data, attrs, _ in items:
+                    self.write_frame(path, data, attrs, compression=self.cfg.session.compression,
+                                     tmp_dir=self.folder / "tmp", fsync=fsync, fsync_dir=False)
+                if fsync:
+                    for d in {p.parent for p, *_ in items}:
+                        fsync_path(d, directory=True)
+                self.manifest.append([it[3] for it in items])
+                break
+            except (OSError, RuntimeError) as exc:
+                if not self._is_disk_full(exc):
+                    raise
+                self._pause(str(exc), items[0][3]["i"])
+        for *_, rec in items:
+            self.done[rec["i"]] = True
+        self.stats["captured"] += len(items)
+
+    # -- main --
+    def run(self) -> dict:
+        """Capture every frame not yet in the manifest. Returns a summary."""
+        t_start = time.monotonic()
+        self._prepare()
+        try:
+            n = len(self.plan)
+            before = int(self.done.sum())
+            self._log("start", resume=self.resume, done=before, frames=n, pid=os.getpid())
+            progress = Progress(n, before, self.stream) if self.show_progress else None
+            if before == n:
+                self._say(f"rig capture: {self.folder} is complete ({n} frames)")
+            count = before
+            try:
+                for unit in self.plan.units():
+                    todo = [i for i in range(unit.start, unit.start + unit.count)
+                            if not self.done[i]]
+                    if not todo:
+                        continue
+                    self._store_unit(self._run_unit(unit, todo))
+                    count += len(todo)
+                    if progress is not None:
+                        progress.update(count)
+            finally:
+                if progress is not None and count > before:
+                    progress.close()
+                if self.rig is not None and self._own_rig:
+                    self.rig.close()
+                elif self.rig is not None:
+                    self.rig.projector.make_safe()
+            elapsed = time.monotonic() - t_start
+            self._log("finish", captured=self.stats["captured"], elapsed_s=round(elapsed, 3))
+            return {"frames": n, "done_before": before, **self.stats,
+                    "elapsed_s": elapsed,
+                    "fps": self.stats["captured"] / elapsed if elapsed > 0 else 0.0}
+        finally:
+            self._release()
+
+
+def verify_session(folder, *, read_frames: bool = True) -> dict:
+    """Check a session: every planned frame in the manifest exactly once, every EXR readable with
+    a matching checksum and frame index. Returns a report (``ok`` True when all hold)."""
+    from .config import parse_config
+
+    folder = Path(folder)
+    meta = json.loads((folder / "session.json").read_text())
+    cfg = parse_config((folder / "rig.toml").read_text(), base=folder)
+    n = len(Plan(cfg.plan))
+    if n != meta["frames"]:
+        raise SessionError(f"{folder}: session.json says {meta['frames']} frames, plan has {n}")
+    raw = (folder / "manifest.jsonl").read_bytes()
+    idx = Manifest.indices(raw[: raw.rfind(b"\n") + 1])
+    counts = np.bincount(idx, minlength=n) if idx.size else np.zeros(n, dtype=np.int64)
+    report = {"frames": n, "manifest_lines": int(idx.size),
+              "missing": int(np.count_nonzero(counts == 0)),
+              "duplicated": int(np.count_nonzero(counts > 1)), "bad_files": []}
+    if read_frames:
+        for rec in Manifest.records(folder / "manifest.jsonl"):
+            try:
+                data, hdr = frameio.read_frame(folder / rec["file"])
+                if hdr["frame_index"] != rec["i"] or hdr["pixels_crc32"] != rec["crc32"]:
+                    raise frameio.FrameFileError("header does not match the manifest")
+            except (frameio.FrameFileError, OSError) as exc:
+                report["bad_files"].append(f"{rec['file']}: {exc}")
+    report["ok"] = (report["missing"] == 0 and report["duplicated"] == 0
+                    and not report["bad_files"])
+    return report
