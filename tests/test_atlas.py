@@ -195,3 +195,34 @@ def test_preview(atlas, tmp_path):
     cols = {tuple(png[atlas.chart_id == c][0]) for c in range(atlas.n_charts)
             if (atlas.chart_id == c).any()}
     assert len(cols) == len({c for c in np.unique(atlas.chart_id) if c >= 0})
+
+
+class TestAtlasCLI:
+    def test_builtin_to_npz_and_preview(self, tmp_path, capsys):
+        import json
+
+        from torchsss.cli import main
+
+        out, png = tmp_path / "a.npz", tmp_path / "a.png"
+        rc = main(["atlas", "builtin:sphere", "--faces", "500", "--texels-per-mm", "3",
+                   "--out", str(out), "--preview", str(png), "--json"])
+        assert rc == 0
+        summary = json.loads(capsys.readouterr().out)
+        a = Atlas.load(out)
+        assert (summary["H"], summary["W"], summary["valid_texels"]) == (a.H, a.W, a.n_valid)
+        assert np.asarray(Image.open(png)).shape == (a.H, a.W, 3)
+
+    def test_mesh_file_and_errors(self, tmp_path, capsys):
+        from torchsss.cli import main
+
+        builtin("torus", 0.02, n_faces=600).export(tmp_path / "t.ply")  # metres
+        assert main(["atlas", str(tmp_path / "t.ply"), "--scale", "1000", "--texels-per-mm",
+                     "2", "--out", str(tmp_path / "t.npz")]) == 0
+        assert "wrote" in capsys.readouterr().out
+        assert main(["atlas", str(tmp_path / "none.obj"), "--texels-per-mm", "2", "--out",
+                     str(tmp_path / "x.npz")]) == 2
+        assert "path must name an existing mesh file" in capsys.readouterr().err
+        assert main(["atlas", "builtin:sphere", "--texels-per-mm", "-1", "--out",
+                     str(tmp_path / "x.npz")]) == 2
+        assert "texels_per_mm must be a finite number > 0" in capsys.readouterr().err
+        assert not (tmp_path / "x.npz").exists()

@@ -240,3 +240,22 @@ class TestPreview:
         for method in ("reinhard", "clamp", "log"):
             y = tone_map(x, method=method)
             assert (np.diff(y.ravel()) >= 0).all() and y.min() >= 0 and y.max() <= 1
+
+
+class TestExrInfoCLI:
+    def test_text_json_and_errors(self, tmp_path, capsys):
+        import json
+
+        from torchsss.cli import main
+
+        write_exr(tmp_path / "a.exr", torch.ones(2, 3, 4), ["R", "G"], {"camera_id": "c1"})
+        assert main(["exr-info", str(tmp_path / "a.exr")]) == 0
+        out = capsys.readouterr().out
+        assert "4x3, 2 channels" in out and "attr camera_id = 'c1'" in out
+        assert main(["exr-info", str(tmp_path / "a.exr"), "--json"]) == 0
+        info = json.loads(capsys.readouterr().out)
+        assert info["channels"] == ["R", "G"] and info["stats"]["G"]["max"] == 1.0
+        (tmp_path / "bad.exr").write_bytes(b"nope")
+        assert main(["exr-info", str(tmp_path / "bad.exr")]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "is not a readable OpenEXR file" in err
