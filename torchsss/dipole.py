@@ -64,6 +64,9 @@ def _one_plus_x_exp(x: torch.Tensor) -> torch.Tensor:
     which cancels to exactly 0 when x ~ 1e-154 (sigma_a = 0); the series keeps it exact, so
     gradients with respect to sigma_a stay right at sigma_a = 0.
     """
+    if not (torch.is_grad_enabled() and x.requires_grad):
+        # values alone: the direct form is accurate for every x >= 0
+        return (1.0 + x) * torch.exp(-x)
     small = x < _SMALL
     xs = torch.where(small, x, torch.zeros_like(x))
     xe = torch.where(small, torch.ones_like(x), x)
@@ -78,6 +81,8 @@ def _exp_over_d_diff(s: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch
     For s b < 0.01 the series (1/a - 1/b) + sum_{n>=2} (-s)^n (a^(n-1) - b^(n-1))/n! is used:
     its linear term cancels exactly, which autograd cannot see in the direct form.
     """
+    if not (torch.is_grad_enabled() and s.requires_grad):
+        return torch.exp(-s * a) / a - torch.exp(-s * b) / b
     finite = torch.isfinite(b)
     bf = torch.where(finite, b, a + 1.0)
     small = finite & (s * bf < _SMALL)
