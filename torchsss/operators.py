@@ -331,6 +331,48 @@ def _mesh_graph(v: np.ndarray, f: np.ndarray):
     return coo_matrix((np.concatenate([w, w]), (rows, cols)), shape=(n, n)).tocsr()
 
 
+def _morton_order(p: np.ndarray, cell: float) -> np.ndarray:
+    """Indices sorting points along a Z-order curve of ``cell``-sized boxes (spatial locality)."""
+    q = np.floor((p - p.min(0)) / cell).astype(np.int64)
+    q = np.clip(q, 0, (1 << 20) - 1)
+    code = np.zeros(len(p), dtype=np.int64)
+    for bit in range(20):
+        for ax in range(3):
+            code |= ((q[:, ax] >> bit) & 1) << (3 * bit + ax)
+    return np.argsort(code, kind="stable")
+
+
+def _pair_geodesics(v, f, pairs, limit: float, chunk: int = 256) -> np.ndarray:
+    """Shortest mesh-graph path length for each pair, ``inf`` beyond ``limit``.
+
+    Sources are processed in spatially compact chunks; each chunk runs Dijkstra on the subgraph
+    of vertices within ``limit`` (Euclidean) of its sources, which holds every path no longer
+    than ``limit``, so the result equals Dijkstra on the whole graph."""
+    from scipy.sparse.csgraph import dijkstra
+    from scipy.spatial import cKDTree
+
+    g = _mesh_graph(v, f)
+    tree = cKDTree(v)
+    geo = np.full(len(pairs), np.inf)
+    src = np.unique(pairs[:, 0])
+    src = src[_morton_order(v[src], max(limit, 1e-12))]
+    starts = np.searchsorted(pairs[:, 0], src)
+    ends = np.searchsorted(pairs[:, 0], src, side="right")
+    for s in range(0, len(src), chunk):
+        sl = src[s:s + chunk]
+        near = tree.query_ball_point(v[sl], limit * (1 + 1e-9))
+        sub = np.unique(np.concatenate([np.asarray(x, dtype=np.int64) for x in near] + [sl]))
+        d = dijkstra(g[sub][:, sub], directed=False, indices=np.searchsorted(sub, sl),
+                     limit=limit)
+        sel = np.concatenate([np.arange(a, b) for a, b in zip(starts[s:s + chunk],
+                                                               ends[s:s + chunk], strict=True)])
+        rows = np.repeat(np.arange(len(sl)), ends[s:s + chunk] - starts[s:s + chunk])
+        cols = np.searchsorted(sub, pairs[sel, 1])
+        ok = (cols < len(sub)) & (sub[np.minimum(cols, len(sub) - 1)] == pairs[sel, 1])
+        geo[sel[ok]] = d[rows[ok], cols[ok]]
+    return geo
+
+
 def vertex_pairs(vertices, radius: float, faces=None, geodesic: bool = False, *,
                  geodesic_limit: float | None = None) -> VertexPairs:
     """Vertex pairs within ``radius`` (mm, Euclidean), via ``scipy.spatial.cKDTree``.
@@ -343,8 +385,9 @@ def vertex_pairs(vertices, radius: float, faces=None, geodesic: bool = False, *,
             (``scipy.sparse.csgraph.dijkstra``) on the mesh edges plus the across-edge diagonals
             of adjacent triangles. It is approximate: a few percent long on curved meshes, exact
             along straight edge chains.
-        geodesic_limit: stop the path search at this length (default ``4 * radius``); pairs
+        geodesic_limit: stop the path search at this length; pairs
             farther along the surface get ``inf`` (e.g. the two faces of a thin plate).
+            Default ``2 * radius``.
 
     Returns:
         :class:`VertexPairs` ``(index (2, M), euclidean (M,), geodesic (M,) or None)``, ``i < j``,
@@ -369,24 +412,13 @@ def vertex_pairs(vertices, radius: float, faces=None, geodesic: bool = False, *,
     eu = np.linalg.norm(v[pairs[:, 0]] - v[pairs[:, 1]], axis=1)
     geo = None
     if geodesic:
-        from scipy.sparse.csgraph import dijkstra
 
         f = faces.detach().cpu().numpy() if isinstance(faces, torch.Tensor) else np.asarray(faces)
         f = f.astype(np.int64)
         if f.ndim != 2 or f.shape[1] != 3 or (len(f) and (f.min() < 0 or f.max() >= len(v))):
             raise TorchSSSValueError(f"{fn}(): faces must be (F, 3) indices into vertices; got "
                                      f"shape {f.shape}")
-        limit = 4.0 * radius if geodesic_limit is None else float(geodesic_limit)
-        g = _mesh_graph(v, f)
-        geo = np.full(len(pairs), np.inf)
-        src = np.unique(pairs[:, 0])
-        chunk = max(1, int(1e7 // max(len(v), 1)))
-        for s in range(0, len(src), chunk):
-            sl = src[s:s + chunk]
-            d = dijkstra(g, directed=False, indices=sl, limit=limit)
-            a = np.searchsorted(pairs[:, 0], sl[0])
-            b = np.searchsorted(pairs[:, 0], sl[-1], side="right")
-            rows = np.searchsorted(sl, pairs[a:b, 0])
-            geo[a:b] = d[rows, pairs[a:b, 1]]
+        limit = 2.0 * radius if geodesic_limit is None else float(geodesic_limit)
+        geo = _pair_geodesics(v, f, pairs, limit)
         geo = torch.from_numpy(geo)
     return VertexPairs(torch.from_numpy(np.ascontiguousarray(pairs.T)), torch.from_numpy(eu), geo)
