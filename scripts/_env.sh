@@ -3,9 +3,23 @@
 # own downloads a multi-GB CUDA build), then the project with its test extras. Reinstalls only when
 # pyproject.toml changed since the last install.
 set -euo pipefail
+# pip on some machines warns about local index folders it cannot find; keep that noise out
+pipq() {
+    local log rc=0
+    log="$(mktemp)"
+    "$VPY" -m pip install -q "$@" >"$log" 2>&1 || rc=$?
+    grep -v "^WARNING: Location" "$log" >&2 || true
+    rm -f "$log"
+    return "$rc"
+}
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 PY="${PYTHON:-python3}"
+if ! "$PY" -c 'import sys; sys.exit(sys.version_info < (3, 10))' 2>/dev/null; then
+    echo "[setup] torchsss needs Python >= 3.10; $PY is $("$PY" --version 2>&1)" >&2
+    echo "[setup] set PYTHON=/path/to/python3.10+ and run again" >&2
+    exit 1
+fi
 if [ ! -x .venv/bin/python ]; then
     echo "[setup] creating .venv with $($PY --version 2>&1)" >&2
     "$PY" -m venv .venv
@@ -13,13 +27,13 @@ fi
 VPY="$ROOT/.venv/bin/python"
 if ! "$VPY" -c "import torch" >/dev/null 2>&1; then
     echo "[setup] installing torch==2.13.0" >&2
-    "$VPY" -m pip install -q --upgrade pip >&2
-    "$VPY" -m pip install -q "torch==2.13.0" >&2
+    pipq --upgrade pip
+    pipq "torch==2.13.0"
 fi
 STAMP=".venv/.torchsss-installed"
 HASH="$(cat pyproject.toml | "$VPY" -c 'import hashlib,sys; print(hashlib.sha256(sys.stdin.buffer.read()).hexdigest())')"
 if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$HASH" ]; then
     echo "[setup] installing torchsss with its test extras" >&2
-    "$VPY" -m pip install -q -e ".[test]" >&2
+    pipq -e ".[test]"
     echo "$HASH" > "$STAMP"
 fi
