@@ -9,12 +9,12 @@ does not lose the page cache; fsync only matters for power loss).
 
 import numpy as np
 import pytest
+from test_rig_session import config_text, kill_and_resume
 
 from rig.config import parse_config
 from rig.emulators import EmulatorSet
 from rig.plan import Plan
 from rig.session import verify_session
-from test_rig_session import config_text, kill_and_resume
 
 SOAK_PLAN = """
 [plan]
