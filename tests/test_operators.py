@@ -223,6 +223,18 @@ class TestVertexPairs:
         ratio = vp.geodesic.numpy()[far] / great[far]
         assert ratio.min() > 0.99 and np.median(ratio) < 1.03 and ratio.max() < 1.08
 
+    def test_local_subgraphs_equal_whole_graph_dijkstra(self, torus):
+        from scipy.sparse.csgraph import dijkstra
+
+        v, f = np.asarray(torus.vertices), np.asarray(torus.faces)
+        vp = op.vertex_pairs(v, 2.0, f, geodesic=True)
+        i, j = vp.index.numpy()
+        src = np.unique(i)[::7]
+        d = dijkstra(op._mesh_graph(v, f), indices=src, limit=4.0)
+        sel = np.isin(i, src)
+        ref = d[np.searchsorted(src, i[sel]), j[sel]]
+        np.testing.assert_allclose(vp.geodesic.numpy()[sel], ref, rtol=1e-12)
+
     def test_geodesic_on_plane_near_euclidean(self):
         m = builtin("plane", 10.0, n_faces=800)
         vp = op.vertex_pairs(m.vertices, 3.0, m.faces, geodesic=True)
