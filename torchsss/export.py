@@ -48,6 +48,7 @@ __all__ = [
     "ParityError",
     "ExportResult",
     "export_onnx",
+    "fold_constants",
     "relative_error",
     "parity_inputs",
     "ort_session",
@@ -328,6 +329,36 @@ def _model_attr(model, *names):
     return None
 
 
+def _model_mask(model, H: int, W: int):
+    """The model's valid-texel mask, from a ``mask`` (H, W) or a ``valid_index`` (flat indices)."""
+    mask = _model_attr(model, "mask")
+    if isinstance(mask, torch.Tensor) and tuple(mask.shape) == (H, W):
+        return mask.detach().cpu().bool()
+    vi = _model_attr(model, "valid_index")
+    if isinstance(vi, torch.Tensor) and vi.ndim == 1 and len(vi):
+        m = torch.zeros(H * W, dtype=torch.bool)
+        m[vi.detach().cpu().long()] = True
+        return m.view(H, W)
+    return None
+
+
+def _model_eta(model) -> float | None:
+    """The model's (fitted) index of refraction, from ``eta`` or ``prior.eta``, if it has one."""
+    for obj in (model, getattr(model, "prior", None)):
+        v = getattr(obj, "eta", None) if obj is not None else None
+        if callable(v) and not isinstance(v, torch.Tensor):
+            try:
+                with torch.no_grad():
+                    v = v()
+            except TypeError:
+                continue
+        if isinstance(v, torch.Tensor) and v.numel() == 1:
+            return float(v.detach())
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            return float(v)
+    return None
+
+
 def _resolve_shape(model, example_input, texture_size, channels) -> tuple[int, int, int]:
     fn = "export_onnx"
     if example_input is not None:
@@ -393,11 +424,72 @@ def _check_single_file(tmpdir: Path, name: str) -> None:
     onnx.checker.check_model(str(tmpdir / name))
 
 
+def fold_constants(model_proto):
+    """Evaluate, once, every node of an ONNX graph that does not depend on the graph's inputs.
+
+    The transfer model derives its kernels and throughputs from its parameters (dipole prior
+    times learned residuals) inside ``forward``; exported as is, a runtime recomputes them on
+    every call unless its own constant folding catches all of them (onnxruntime does not fold
+    ``CastLike``). Here the input-independent part runs once in onnxruntime and its results
+    become initializers, so the shipped graph holds only the ops applied to ``E``. Nodes with
+    subgraphs are left alone.
+
+    Returns:
+        ``(new ModelProto, number of nodes folded)``.
+    """
+    import onnx
+    import onnxruntime as ort
+    from onnx import helper, numpy_helper
+
+    g = model_proto.graph
+    dynamic = {i.name for i in g.input}
+    static_nodes, dynamic_nodes = [], []
+    for n in g.node:
+        has_graph = any(a.type in (onnx.AttributeProto.GRAPH, onnx.AttributeProto.GRAPHS)
+                        for a in n.attribute)
+        if has_graph or any(i in dynamic for i in n.input if i):
+            dynamic_nodes.append(n)
+            dynamic.update(o for o in n.output if o)
+        else:
+            static_nodes.append(n)
+    if not static_nodes:
+        return model_proto, 0
+    static_out = {o for n in static_nodes for o in n.output if o}
+    need: list[str] = []
+    for name in [i for n in dynamic_nodes for i in n.input] + [o.name for o in g.output]:
+        if name in static_out and name not in need:
+            need.append(name)
+    vals = []
+    if need:
+        sub = helper.make_graph(static_nodes, "fold", [],
+                                [helper.make_empty_tensor_value_info(n) for n in need],
+                                initializer=list(g.initializer))
+        subm = helper.make_model(sub, opset_imports=model_proto.opset_import,
+                                 ir_version=model_proto.ir_version)
+        opts = ort.SessionOptions()
+        opts.log_severity_level = 3
+        sess = ort.InferenceSession(subm.SerializeToString(), opts,
+                                    providers=["CPUExecutionProvider"])
+        vals = sess.run(need, {})
+    used = {i for n in dynamic_nodes for i in n.input} | {o.name for o in g.output}
+    inits = [t for t in g.initializer if t.name in used]
+    inits += [numpy_helper.from_array(np.asarray(v), name) for name, v in zip(need, vals,
+                                                                               strict=True)]
+    ng = helper.make_graph(dynamic_nodes, g.name, list(g.input), list(g.output),
+                           initializer=inits)
+    nm = helper.make_model(ng, opset_imports=model_proto.opset_import,
+                           ir_version=model_proto.ir_version)
+    nm.producer_name, nm.producer_version = model_proto.producer_name, \
+        model_proto.producer_version
+    return nm, len(static_nodes)
+
+
 def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor | None = None,
                 texture_size=None, channels: int | None = None, wavelengths_nm=None,
-                mesh=None, mask=None, opset: int = DEFAULT_OPSET, tol: float = DEFAULT_TOL,
+                mesh=None, mask=None, eta: float | None = None, opset: int = DEFAULT_OPSET,
+                tol: float = DEFAULT_TOL,
                 n_random: int = 3, n_impulses: int = 8, seed: int = 0,
-                exporter: str = "dynamo", metadata: dict | None = None,
+                exporter: str = "dynamo", fold: bool = True, metadata: dict | None = None,
                 threads: int | None = None) -> ExportResult:
     """Export a transfer model to ``NAME.onnx`` + ``NAME.json``, verified in onnxruntime.
 
@@ -414,13 +506,18 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
         wavelengths_nm: one wavelength per channel (default: the model's ``wavelengths_nm``).
         mesh: path of the mesh (with UVs) the texel grid belongs to; its SHA-256 goes in the
             sidecar so a renderer can check it has the right mesh.
-        mask: ``(H, W)`` bool valid texels for the parity inputs (default: the model's ``mask``).
+        mask: ``(H, W)`` bool valid texels for the parity inputs (default: the model's ``mask``
+            or ``valid_index``).
+        eta: the object's index of refraction, recorded for the renderer's Fresnel terms
+            (default: the model's ``eta`` or ``prior.eta``; ``null`` in the sidecar if neither).
         opset: ONNX opset (>= 17).
         tol: the largest allowed ``max_rel_err`` (see :func:`relative_error`).
         n_random, n_impulses, seed: the parity inputs (see :func:`parity_inputs`); run as two
             batches of those sizes plus one batch-1 input, which exercises the dynamic batch axis.
         exporter: ``"dynamo"`` (``torch.export``; the default and the supported path) or
             ``"torchscript"`` (the legacy tracer, kept so its known failures can be tested).
+        fold: evaluate the input-independent part of the graph once (see
+            :func:`fold_constants`); the parity check runs on the folded graph.
         metadata: extra JSON-able entries for the sidecar (under ``"metadata"``).
         threads: onnxruntime intra-op threads for the check.
 
@@ -459,11 +556,11 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
             raise ExportError(f"{fn}(): wavelengths_nm must have one entry per channel ({C}); "
                               f"got {wavelengths_nm}")
     if mask is None:
-        mask = _model_attr(model, "mask")
-        if isinstance(mask, torch.Tensor) and tuple(mask.shape) != (H, W):
-            mask = None
+        mask = _model_mask(model, H, W)
     if isinstance(mask, torch.Tensor):
         mask = mask.detach().cpu().numpy()
+    if eta is None:
+        eta = _model_eta(model)
     mesh_sha = None
     if mesh is not None:
         if not Path(mesh).is_file():
@@ -471,8 +568,10 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
         mesh_sha = sha256_file(mesh)
 
     m = copy.deepcopy(model).float().eval()
-    x = (example_input.detach().float()[:1].clone() if example_input is not None
-         else torch.rand(1, C, H, W, generator=torch.Generator().manual_seed(seed)))
+    # a batch of 2: with a batch-1 example torch.export may specialize the batch axis to 1
+    x = (example_input.detach().float()[:1].expand(2, -1, -1, -1).clone()
+         if example_input is not None
+         else torch.rand(2, C, H, W, generator=torch.Generator().manual_seed(seed)))
     out.parent.mkdir(parents=True, exist_ok=True)
     tmpdir = Path(tempfile.mkdtemp(prefix=f".{out.stem}.", suffix=".export", dir=out.parent))
     try:
@@ -480,11 +579,19 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
         t0 = time.perf_counter()
         export_warnings = _export_graph(m, x, str(tmp_onnx), opset, exporter)
         _check_single_file(tmpdir, out.name)
+        n_folded = 0
+        if fold:
+            import onnx
+
+            proto, n_folded = fold_constants(onnx.load(str(tmp_onnx)))
+            if n_folded:
+                onnx.save(proto, str(tmp_onnx))
+                _check_single_file(tmpdir, out.name)
         t1 = time.perf_counter()
 
         # parity: the same inputs through eager torch and onnxruntime
         sess = ort_session(tmp_onnx, threads)
-        inputs = {"example": x, **parity_inputs((C, H, W), mask=mask, n_random=n_random,
+        inputs = {"example": x[:1], **parity_inputs((C, H, W), mask=mask, n_random=n_random,
                                                 n_impulses=n_impulses, seed=seed + 1)}
         per = {}
         worst, worst_l2 = 0.0, 0.0
@@ -525,6 +632,7 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
             "channels": C,
             "wavelengths_nm": wavelengths_nm,
             "units": dict(UNITS),
+            "eta": None if eta is None else float(eta),
             "texel_convention": "texel (i, j) centre at u = (j + 0.5) / W, v = 1 - (i + 0.5) / H",
             "mesh_file": Path(mesh).name if mesh is not None else None,
             "mesh_sha256": mesh_sha,
@@ -533,6 +641,7 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
             "onnxruntime_version": onnxruntime.__version__,
             "opset": opset,
             "exporter": exporter,
+            "folded_nodes": n_folded,
             "parity": {
                 "max_rel_err": worst,
                 "rel_l2_err": worst_l2,
