@@ -23,14 +23,15 @@ from rig.turntable import Turntable
 
 @pytest.fixture
 def emu(tmp_path):
-    with EmulatorSet(tmp_path / "emu", speed_deg_s=36000.0, late_s=0.3, silent_s=0.5,
+    # Timeouts are generous against the load of a shared machine; "late" is well past them.
+    with EmulatorSet(tmp_path / "emu", speed_deg_s=36000.0, late_s=0.6, silent_s=1.2,
                      down_s=0.1) as e:
         yield e
 
 
 @pytest.fixture
 def projector(emu):
-    p = LaserProjector.open_serial(emu.projector.port, timeout_s=0.1, retries=3)
+    p = LaserProjector.open_serial(emu.projector.port, timeout_s=0.2, retries=3)
     p.connect()
     yield p
     p.close()
@@ -38,7 +39,7 @@ def projector(emu):
 
 @pytest.fixture
 def turntable(emu):
-    t = Turntable.open_serial(emu.turntable.port, steps_per_rev=36000, timeout_s=0.1,
+    t = Turntable.open_serial(emu.turntable.port, steps_per_rev=36000, timeout_s=0.2,
                               poll_interval_s=0.002)
     t.connect()
     yield t
@@ -78,7 +79,7 @@ class TestProjectorOverPty:
     def test_late_reply_is_not_taken_for_the_next(self, emu, projector):
         emu.projector.faults.inject("late")
         projector.move(1, 2)
-        time.sleep(0.35)  # the late "@.. OK" now sits in the input buffer
+        time.sleep(0.65)  # the late "@.. OK" now sits in the input buffer
         assert projector.position() == (1, 2)
 
     def test_stops_answering(self, emu, projector):
@@ -86,8 +87,11 @@ class TestProjectorOverPty:
         t0 = time.monotonic()
         with pytest.raises(DeviceTimeout, match=r"no usable reply after 4 tries"):
             projector.ping()
-        assert time.monotonic() - t0 < 1.0
-        time.sleep(0.2)
+        elapsed = time.monotonic() - t0
+        # 4 tries x 0.2 s, then the laser-off attempts (2 commands x 2 tries x 0.2 s, some of
+        # which the device may answer once its 1.2 s of silence end): a clear error, not a hang.
+        assert elapsed < 1.8
+        time.sleep(max(0.0, 1.3 - elapsed))
         assert projector.ping() == "--"
 
     def test_disconnect_mid_command_then_reconnect(self, emu, projector):
