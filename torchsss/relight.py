@@ -1,0 +1,842 @@
+"""Relighting with an exported transfer model: the renderer's side, in onnxruntime.
+
+The chain, per spectral channel ``c`` (units: mm, W, sr):
+
+1. **Irradiance on the surface** ``E_s(x) = E_perp(x) cos(theta_i) V(x)`` [W mm^-2] at each
+   texel's 3D point ``x`` with normal ``n``: ``E_perp`` is the irradiance on a plane facing the
+   light (point, spot and projector lights: ``I(omega) / d^2`` with the radiant intensity ``I``
+   [W sr^-1] and the distance ``d`` [mm]; a laser: the Gaussian beam profile
+   ``2 P / (pi w^2) exp(-2 rho^2 / w^2)`` with power ``P`` [W], ``1/e^2`` radius ``w`` and the
+   distance ``rho`` from the beam axis), ``cos(theta_i) = n . l`` with ``l`` the unit vector
+   towards the light, and ``V`` the visibility from a shadow ray cast with trimesh + embree
+   (origins offset by ``eps`` along ``l``).
+2. **Entry Fresnel term**: the flux entering per texel ``Phi(x) = E_s(x) F_t(cos theta_i, eta)
+   A(x)`` [W], with ``A`` the texel's surface area [mm^2] from the atlas — the model's input.
+3. **The model** (onnxruntime, CPU): ``B = model(Phi)``, the exitant radiant exitance per texel
+   [W mm^-2].
+4. **Exit Fresnel term, radiance**: ``L_o(x, omega_o) = B(x) F_t(cos theta_o, eta) /
+   (pi (1 - F_dr,ext(eta)))`` [W mm^-2 sr^-1] with ``F_dr,ext = 2 int_0^1 F_r(mu) mu dmu`` the
+   hemispherical Fresnel reflectance for light from outside (``fresnel_moment(eta, 1,
+   internal=False)``). Why this form: the dataset contract defines ``B`` (the simulator's
+   ``response``, the model's output) as the radiant exitance that *leaves* the surface — the
+   boundary's internal reflection is already inside it (the partial-current / ``A`` boundary
+   condition). The angular shape of the escaping light is the Fresnel transmittance lobe
+   ``F_t(cos theta_o) cos theta_o`` (the diffusion radiance just inside the boundary is nearly
+   isotropic, and by reciprocity the transmittance towards the outside angle ``theta_o`` equals
+   ``F_t(cos theta_o, eta)`` for light coming in at that angle), so the radiance is that lobe
+   normalized to integrate to ``B``: ``int L_o cos dOmega = B``. Jensen et al. (2001)'s
+   ``S_d = (1/pi) F_t R_d F_t`` uses the same lobe without the normalization, so it loses the
+   fraction ``F_dr,ext`` (5-10% for eta 1.3-1.5) a second time; the normalized lobe is pbrt-v3's
+   ``SeparableBSSRDF::Sw`` (Pharr, Jakob, Humphreys 2016, sec. 11.4.1; d'Eon and Irving 2011).
+5. **Camera**: a pinhole camera ray cast against the mesh; each hit's UV (barycentric
+   interpolation of the atlas UVs) is looked up in the texel grid by bilinear interpolation over
+   valid texels only (gutters never leak in).
+
+Everything here is numpy + trimesh + onnxruntime; torch is used only for the Fresnel functions of
+:mod:`torchsss.optics` (plain tensor math), never to run the model.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from torchsss._checks import TorchSSSValueError
+
+__all__ = [
+    "PointLight",
+    "SpotLight",
+    "LaserSpot",
+    "ProjectedPattern",
+    "Illumination",
+    "Camera",
+    "CameraView",
+    "OnnxTransfer",
+    "make_pattern",
+    "scene_mesh",
+    "illuminate",
+    "entering_flux",
+    "exit_radiance_factor",
+    "default_camera",
+    "default_light_position",
+    "view",
+    "render",
+    "rel_l2",
+    "orbit",
+    "load_atlas_for_mesh",
+    "relight",
+    "to_display",
+    "write_gif",
+]
+
+_EPS_REL = 1e-4  # shadow-ray origin offset, relative to the bounding-box diagonal
+
+
+class RelightError(TorchSSSValueError):
+    """A relighting input that cannot be used; the message says which and why."""
+
+
+def _vec3(fn: str, name: str, v) -> np.ndarray:
+    a = np.asarray(v, dtype=np.float64).reshape(-1)
+    if a.shape != (3,) or not np.isfinite(a).all():
+        raise RelightError(f"{fn}(): {name} must be 3 finite numbers (mm); got {v!r}")
+    return a
+
+
+def _unit(fn: str, name: str, v) -> np.ndarray:
+    a = _vec3(fn, name, v)
+    n = np.linalg.norm(a)
+    if not n > 0:
+        raise RelightError(f"{fn}(): {name} must be a non-zero vector; got {v!r}")
+    return a / n
+
+
+def _per_channel(fn: str, name: str, v, channels: int) -> np.ndarray:
+    a = np.asarray(v, dtype=np.float64).reshape(-1)
+    if a.size == 1:
+        a = np.repeat(a, channels)
+    if a.shape != (channels,) or not np.isfinite(a).all() or (a < 0).any():
+        raise RelightError(f"{fn}(): {name} must be one number >= 0 or {channels} of them (one "
+                           f"per channel); got {v!r}")
+    return a
+
+
+# ---------------------------------------------------------------------------------------------
+# lights
+
+
+@dataclass(frozen=True)
+class PointLight:
+    """An isotropic point light.
+
+    Attributes:
+        position_mm: ``(3,)`` position [mm].
+        intensity_w_sr: radiant intensity [W sr^-1], one number or one per channel.
+    """
+
+    position_mm: tuple
+    intensity_w_sr: object = 1.0
+    kind: str = field(default="point", init=False)
+
+
+@dataclass(frozen=True)
+class SpotLight:
+    """A point light limited to a cone, with a smooth edge.
+
+    Attributes:
+        position_mm: ``(3,)`` position [mm].
+        direction: ``(3,)`` axis of the cone (where it points).
+        intensity_w_sr: on-axis radiant intensity [W sr^-1] (number or per channel).
+        cone_deg: half-angle where the intensity reaches zero [degrees].
+        falloff_deg: width of the smooth (smoothstep) edge inside ``cone_deg`` [degrees].
+    """
+
+    position_mm: tuple
+    direction: tuple
+    intensity_w_sr: object = 1.0
+    cone_deg: float = 20.0
+    falloff_deg: float = 5.0
+    kind: str = field(default="spot", init=False)
+
+
+@dataclass(frozen=True)
+class LaserSpot:
+    """A collimated Gaussian beam (a laser pointer).
+
+    Attributes:
+        origin_mm: ``(3,)`` a point on the beam axis before the object [mm].
+        direction: ``(3,)`` beam direction.
+        power_w: beam power [W] (number or per channel).
+        radius_mm: ``1/e^2`` beam radius ``w`` [mm].
+    """
+
+    origin_mm: tuple
+    direction: tuple
+    power_w: object = 1e-3
+    radius_mm: float = 0.5
+    kind: str = field(default="laser", init=False)
+
+
+@dataclass(frozen=True)
+class ProjectedPattern:
+    """A pinhole projector: a point light whose intensity is an image.
+
+    Attributes:
+        position_mm: ``(3,)`` projector centre [mm].
+        look_at_mm: ``(3,)`` the point the optical axis passes through [mm].
+        pattern: ``(h, w)`` or ``(C, h, w)`` array of values in [0, 1] (row 0 at the top).
+        intensity_w_sr: radiant intensity of a pattern value of 1 [W sr^-1].
+        fov_deg: full horizontal field of view [degrees].
+        up: ``(3,)`` the image's up direction.
+    """
+
+    position_mm: tuple
+    look_at_mm: tuple
+    pattern: np.ndarray
+    intensity_w_sr: object = 1.0
+    fov_deg: float = 30.0
+    up: tuple = (0.0, 0.0, 1.0)
+    kind: str = field(default="pattern", init=False)
+
+
+def make_pattern(spec: str, size: int = 256) -> np.ndarray:
+    """A projector pattern by name: ``checker:N`` (N x N squares), ``stripes:N`` (N vertical
+    bars), ``dots:N`` (an N x N grid of discs), or a path to an image file (grey, in [0, 1]).
+
+    Returns:
+        ``(size, size)`` float32 (files: their own size, ``(3, h, w)`` for colour images).
+    """
+    fn = "make_pattern"
+    name, _, arg = str(spec).partition(":")
+    if name in ("checker", "stripes", "dots"):
+        try:
+            n = int(arg) if arg else 8
+        except ValueError:
+            raise RelightError(f"{fn}(): spec must be NAME:N with an integer N; got "
+                               f"{spec!r}") from None
+        if n < 1:
+            raise RelightError(f"{fn}(): N must be >= 1; got {spec!r}")
+        t = (np.arange(size) + 0.5) / size * n
+        ii, jj = np.meshgrid(t, t, indexing="ij")
+        if name == "checker":
+            p = ((np.floor(ii) + np.floor(jj)) % 2 == 0)
+        elif name == "stripes":
+            p = np.floor(jj) % 2 == 0
+        else:
+            p = ((ii % 1 - 0.5) ** 2 + (jj % 1 - 0.5) ** 2) < 0.3**2
+        return p.astype(np.float32)
+    path = Path(spec)
+    if not path.is_file():
+        raise RelightError(f"{fn}(): spec must be checker:N, stripes:N, dots:N or an image file; "
+                           f"got {spec!r}")
+    from PIL import Image
+
+    img = np.asarray(Image.open(path).convert("RGB"), dtype=np.float32) / 255.0
+    return np.ascontiguousarray(img.transpose(2, 0, 1))
+
+
+def _plain(v):
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, (tuple, list)):
+        return [_plain(x) for x in v]
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def _light_dict(light) -> dict:
+    d = asdict(light)
+    if isinstance(light, ProjectedPattern):
+        d["pattern"] = f"array{tuple(np.shape(light.pattern))}"
+    return {k: _plain(v) for k, v in d.items()}
+
+
+# ---------------------------------------------------------------------------------------------
+# geometry
+
+
+def scene_mesh(atlas):
+    """The atlas's welded mesh as a ``trimesh.Trimesh`` (same face order as ``atlas.faces``), for
+    ray casting; embree is used when installed."""
+    import trimesh
+
+    return trimesh.Trimesh(np.asarray(atlas.mesh_vertices, np.float64),
+                           np.asarray(atlas.mesh_faces, np.int64), process=False)
+
+
+def _first_hit_distance(scene, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Distance along each ray to its first hit (``inf`` for none)."""
+    t = np.full(len(origins), np.inf)
+    if len(origins) == 0:
+        return t
+    loc, ray, _ = scene.ray.intersects_location(origins, dirs, multiple_hits=False)
+    if len(ray):
+        t[ray] = np.einsum("nd,nd->n", loc - origins[ray], dirs[ray])
+    return t
+
+
+def _bounds(atlas) -> tuple[np.ndarray, float]:
+    v = np.asarray(atlas.mesh_vertices, np.float64)
+    lo, hi = v.min(0), v.max(0)
+    return 0.5 * (lo + hi), float(np.linalg.norm(hi - lo))
+
+
+@dataclass(frozen=True)
+class Illumination:
+    """Per-texel illumination of an atlas.
+
+    Attributes:
+        irradiance: ``(C, H, W)`` float32 irradiance on the surface ``E_s`` [W mm^-2] (cosine and
+            shadowing included; 0 outside the mask).
+        cos_i: ``(H, W)`` float32 cosine of the incidence angle (0 where unlit or back-facing).
+    """
+
+    irradiance: np.ndarray
+    cos_i: np.ndarray
+
+
+def illuminate(atlas, light, channels: int, *, scene=None, shadows: bool = True) -> Illumination:
+    """Irradiance on every valid texel of ``atlas`` from one light.
+
+    Args:
+        atlas: :class:`torchsss.atlas.Atlas`.
+        light: :class:`PointLight`, :class:`SpotLight`, :class:`LaserSpot` or
+            :class:`ProjectedPattern`.
+        channels: number of spectral channels ``C``.
+        scene: the ray-casting mesh (default :func:`scene_mesh`; pass one to reuse it).
+        shadows: cast shadow rays (``False``: every front-facing texel is lit).
+
+    Returns:
+        :class:`Illumination`.
+    """
+    fn = "illuminate"
+    H, W = atlas.mask.shape
+    vi = atlas.valid_index
+    x = np.asarray(atlas.position, np.float64).reshape(-1, 3)[vi]
+    n = np.asarray(atlas.normal, np.float64).reshape(-1, 3)[vi]
+    if scene is None and shadows:
+        scene = scene_mesh(atlas)
+    eps = _EPS_REL * _bounds(atlas)[1]
+    C = int(channels)
+    if isinstance(light, LaserSpot):
+        o = _vec3(fn, "origin_mm", light.origin_mm)
+        d = _unit(fn, "direction", light.direction)
+        P = _per_channel(fn, "power_w", light.power_w, C)
+        w = float(light.radius_mm)
+        if not w > 0:
+            raise RelightError(f"{fn}(): radius_mm must be > 0; got {light.radius_mm!r}")
+        rel = x - o
+        along = rel @ d
+        rho2 = np.einsum("nd,nd->n", rel, rel) - along**2
+        l_dir = np.broadcast_to(-d, x.shape)
+        cos = n @ -d
+        # Gaussian beam: E_perp = 2 P / (pi w^2) exp(-2 rho^2 / w^2); only within 4 w matters
+        near = (along > 0) & (rho2 < (4 * w) ** 2) & (cos > 0)
+        e_perp = np.zeros((C, len(x)))
+        prof = np.exp(-2.0 * rho2[near] / w**2) * 2.0 / (math.pi * w**2)
+        e_perp[:, near] = P[:, None] * prof[None]
+        lit = near
+        d_light = np.full(len(x), np.inf)
+    else:
+        pos = _vec3(fn, "position_mm", light.position_mm)
+        I0 = _per_channel(fn, "intensity_w_sr", light.intensity_w_sr, C)
+        to_l = pos - x
+        d_light = np.linalg.norm(to_l, axis=1)
+        l_dir = to_l / np.maximum(d_light, 1e-300)[:, None]
+        cos = np.einsum("nd,nd->n", n, l_dir)
+        gain = np.ones((C, len(x)))
+        if isinstance(light, SpotLight):
+            axis = _unit(fn, "direction", light.direction)
+            cone, soft = math.radians(light.cone_deg), math.radians(light.falloff_deg)
+            if not (0 < cone < math.pi and 0 <= soft <= cone):
+                raise RelightError(f"{fn}(): cone_deg must be in (0, 180) and falloff_deg in "
+                                   f"[0, cone_deg]; got {light.cone_deg}, {light.falloff_deg}")
+            ang = np.arccos(np.clip(-l_dir @ axis, -1.0, 1.0))
+            t = np.clip((cone - ang) / max(soft, 1e-12), 0.0, 1.0)
+            gain = gain * (t * t * (3 - 2 * t))[None]  # smoothstep edge
+        elif isinstance(light, ProjectedPattern):
+            gain = gain * _pattern_gain(fn, light, x, C)[0]
+        elif not isinstance(light, PointLight):
+            raise RelightError(f"{fn}(): light must be a PointLight, SpotLight, LaserSpot or "
+                               f"ProjectedPattern; got {type(light).__name__}")
+        # point source: E_perp = I(omega) / d^2
+        e_perp = I0[:, None] * gain / np.maximum(d_light, 1e-12)[None] ** 2
+        lit = (cos > 0) & (gain.max(0) > 0)
+    if shadows and lit.any():
+        idx = np.flatnonzero(lit)
+        t = _first_hit_distance(scene, x[idx] + eps * l_dir[idx], np.ascontiguousarray(
+            l_dir[idx]))
+        blocked = t < (d_light[idx] - 2 * eps)
+        lit = lit.copy()
+        lit[idx[blocked]] = False
+    cos_lit = np.where(lit, np.clip(cos, 0.0, 1.0), 0.0)
+    irr = np.zeros((C, H * W), np.float32)
+    irr[:, vi] = e_perp * cos_lit[None]
+    cos_map = np.zeros(H * W, np.float32)
+    cos_map[vi] = cos_lit
+    return Illumination(irr.reshape(C, H, W), cos_map.reshape(H, W))
+
+
+def _pattern_gain(fn: str, light: ProjectedPattern, x: np.ndarray, C: int):
+    pat = np.asarray(light.pattern, np.float64)
+    if pat.ndim == 2:
+        pat = pat[None]
+    if pat.ndim != 3 or pat.shape[0] not in (1, C) or not np.isfinite(pat).all():
+        raise RelightError(f"{fn}(): pattern must be (h, w) or ({C}, h, w) finite values; got "
+                           f"shape {pat.shape}")
+    pos = _vec3(fn, "position_mm", light.position_mm)
+    f, r, u = _frame(fn, pos, _vec3(fn, "look_at_mm", light.look_at_mm), light.up)
+    h, w = pat.shape[1:]
+    rel = x - pos
+    z = rel @ f
+    tan_h = math.tan(math.radians(light.fov_deg) / 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sx = (rel @ r) / z / tan_h  # in [-1, 1] across the width
+        sy = (rel @ u) / z / (tan_h * h / w)
+    inside = (z > 0) & (np.abs(sx) < 1) & (np.abs(sy) < 1)
+    col = np.clip(((sx + 1) / 2 * w).astype(np.int64, copy=False), 0, w - 1)
+    row = np.clip(((1 - sy) / 2 * h).astype(np.int64, copy=False), 0, h - 1)
+    g = np.zeros((C, len(x)))
+    vals = pat[:, row[inside], col[inside]]
+    g[:, inside] = np.broadcast_to(vals, (C, int(inside.sum())))
+    return g, inside
+
+
+def entering_flux(illum: Illumination, area_mm2, eta: float) -> np.ndarray:
+    """The model's input: flux entering per texel ``Phi = E_s F_t(cos theta_i, eta) A`` [W].
+
+    Args:
+        illum: from :func:`illuminate`.
+        area_mm2: ``(H, W)`` texel areas [mm^2] (``atlas.area_mm2``).
+        eta: the object's index of refraction.
+
+    Returns:
+        ``(C, H, W)`` float32.
+    """
+    import torch
+
+    from torchsss.optics import fresnel_transmittance
+
+    ft = fresnel_transmittance(torch.from_numpy(np.asarray(illum.cos_i, np.float64)),
+                               float(eta)).numpy()
+    return (illum.irradiance * ft[None] * np.asarray(area_mm2, np.float64)[None]).astype(
+        np.float32)
+
+
+def exit_radiance_factor(cos_o, eta: float) -> np.ndarray:
+    """``F_t(cos theta_o, eta) / (pi (1 - F_dr,ext(eta)))`` [sr^-1]: radiance per unit radiant
+    exitance in direction ``theta_o`` (see the module docstring); integrates to 1 over the
+    hemisphere with weight ``cos theta_o``."""
+    import torch
+
+    from torchsss.optics import fresnel_moment, fresnel_transmittance
+
+    c = torch.as_tensor(np.clip(np.asarray(cos_o, np.float64), 0.0, 1.0))
+    f_dr_ext = float(2.0 * fresnel_moment(torch.tensor(float(eta), dtype=torch.float64), 1,
+                                          internal=False))
+    return (fresnel_transmittance(c, float(eta)).numpy() / (math.pi * (1.0 - f_dr_ext)))
+
+
+# ---------------------------------------------------------------------------------------------
+# camera
+
+
+def _frame(fn, eye, target, up):
+    f = target - eye
+    if not np.linalg.norm(f) > 0:
+        raise RelightError(f"{fn}(): the target must differ from the position; got {eye}")
+    f = f / np.linalg.norm(f)
+    up = _unit(fn, "up", up)
+    r = np.cross(f, up)
+    if np.linalg.norm(r) < 1e-9:  # looking along up: pick another up
+        r = np.cross(f, np.array([0.0, 1.0, 0.0]) if abs(f[1]) < 0.9 else np.array([1.0, 0, 0]))
+    r = r / np.linalg.norm(r)
+    return f, r, np.cross(r, f)
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A pinhole camera.
+
+    Attributes:
+        position_mm: ``(3,)`` eye [mm].
+        look_at_mm: ``(3,)`` the point at the image centre [mm].
+        fov_deg: full horizontal field of view [degrees].
+        width_px, height_px: image size [pixels].
+        up: ``(3,)`` up direction.
+    """
+
+    position_mm: tuple
+    look_at_mm: tuple
+    fov_deg: float = 30.0
+    width_px: int = 256
+    height_px: int = 256
+    up: tuple = (0.0, 0.0, 1.0)
+
+    def rays(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(origins (N, 3), unit directions (N, 3))``, row-major pixels, row 0 at the top."""
+        fn = "Camera.rays"
+        if not (int(self.width_px) >= 1 and int(self.height_px) >= 1
+                and 0 < float(self.fov_deg) < 180):
+            raise RelightError(f"{fn}(): width_px, height_px must be >= 1 and fov_deg in (0, "
+                               f"180); got {self.width_px}, {self.height_px}, {self.fov_deg}")
+        eye = _vec3(fn, "position_mm", self.position_mm)
+        f, r, u = _frame(fn, eye, _vec3(fn, "look_at_mm", self.look_at_mm), self.up)
+        w, h = int(self.width_px), int(self.height_px)
+        t = math.tan(math.radians(self.fov_deg) / 2)
+        sx = ((np.arange(w) + 0.5) / w * 2 - 1) * t
+        sy = (1 - (np.arange(h) + 0.5) / h * 2) * t * h / w
+        yy, xx = np.meshgrid(sy, sx, indexing="ij")
+        d = f[None] + xx.reshape(-1, 1) * r[None] + yy.reshape(-1, 1) * u[None]
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        return np.broadcast_to(eye, d.shape).copy(), d
+
+
+def default_light_position(atlas, azimuth_deg: float = -60.0, elevation_deg: float = 40.0,
+                           distance: float = 2.0) -> np.ndarray:
+    """A position ``distance`` bounding-box diagonals from the object's centre, at the given
+    azimuth (about +z, from +x) and elevation [degrees]."""
+    c, diag = _bounds(atlas)
+    a, e = math.radians(azimuth_deg), math.radians(elevation_deg)
+    return c + distance * diag * np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a),
+                                           math.sin(e)])
+
+
+def default_camera(atlas, width_px: int = 256, height_px: int = 256, *,
+                   azimuth_deg: float = -70.0, elevation_deg: float = 30.0) -> Camera:
+    """A camera looking at the object's centre, framing its bounding sphere."""
+    c, diag = _bounds(atlas)
+    fov = 30.0
+    radius = float(np.linalg.norm(np.asarray(atlas.mesh_vertices) - c, axis=1).max())
+    dist = radius / math.sin(math.radians(fov) / 2) * 1.08
+    eye = default_light_position(atlas, azimuth_deg, elevation_deg, dist / diag)
+    return Camera(tuple(float(v) for v in eye), tuple(float(v) for v in c), fov, int(width_px),
+                  int(height_px))
+
+
+@dataclass(frozen=True)
+class CameraView:
+    """Where each pixel of a camera lands in the texel grid (computed once, reused per frame).
+
+    Attributes:
+        hit: ``(h, w)`` bool, the pixel sees the object.
+        texel: ``(N_hit, 4)`` int64 flat texel indices of the bilinear footprint.
+        weight: ``(N_hit, 4)`` float32 bilinear weights over valid texels (rows sum to 1; 0 for
+            a pixel whose footprint has no valid texel).
+        cos_o: ``(N_hit,)`` cosine between the surface normal and the direction to the eye.
+        camera: the :class:`Camera`.
+    """
+
+    hit: np.ndarray
+    texel: np.ndarray
+    weight: np.ndarray
+    cos_o: np.ndarray
+    camera: Camera
+
+
+def view(atlas, camera: Camera, *, scene=None) -> CameraView:
+    """Ray cast ``camera`` against the atlas's mesh and map the hits to texels."""
+    import trimesh
+
+    scene = scene_mesh(atlas) if scene is None else scene
+    o, d = camera.rays()
+    loc, ray, tri = scene.ray.intersects_location(o, d, multiple_hits=False)
+    h, w = int(camera.height_px), int(camera.width_px)
+    H, W = atlas.mask.shape
+    faces = np.asarray(atlas.faces)
+    bary = trimesh.triangles.points_to_barycentric(
+        np.asarray(atlas.vertices, np.float64)[faces[tri]], loc)
+    uv = np.einsum("nk,nkd->nd", bary, np.asarray(atlas.uv, np.float64)[faces[tri]])
+    # texel (i, j) centre at u = (j + 0.5) / W, v = 1 - (i + 0.5) / H
+    fx = uv[:, 0] * W - 0.5
+    fy = (1.0 - uv[:, 1]) * H - 0.5
+    j0, i0 = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
+    ax, ay = fx - j0, fy - i0
+    ii = np.stack([i0, i0, i0 + 1, i0 + 1], 1)
+    jj = np.stack([j0, j0 + 1, j0, j0 + 1], 1)
+    wt = np.stack([(1 - ay) * (1 - ax), (1 - ay) * ax, ay * (1 - ax), ay * ax], 1)
+    inb = (ii >= 0) & (ii < H) & (jj >= 0) & (jj < W)
+    ii, jj = np.clip(ii, 0, H - 1), np.clip(jj, 0, W - 1)
+    wt = wt * inb * np.asarray(atlas.mask)[ii, jj]
+    s = wt.sum(1, keepdims=True)
+    wt = np.where(s > 0, wt / np.where(s > 0, s, 1.0), 0.0)
+    # shading normal: the smooth vertex normals of the welded mesh
+    vn = np.asarray(scene.vertex_normals, np.float64)
+    nrm = np.einsum("nk,nkd->nd", bary, vn[np.asarray(scene.faces)[tri]])
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
+    cos_o = np.clip(-np.einsum("nd,nd->n", nrm, d[ray]), 0.0, 1.0)
+    hit = np.zeros(h * w, bool)
+    hit[ray] = True
+    order = np.argsort(ray)  # pixel order
+    return CameraView(hit=hit.reshape(h, w), texel=(ii * W + jj)[order],
+                      weight=wt[order].astype(np.float32), cos_o=cos_o[order].astype(np.float32),
+                      camera=camera)
+
+
+def render(cv: CameraView, exitance: np.ndarray, eta: float) -> np.ndarray:
+    """Radiance image of an exitance texture ``(C, H, W)`` [W mm^-2] (or ``(B, C, H, W)``) seen
+    by a :class:`CameraView`: ``(C, h, w)`` (or ``(B, C, h, w)``) [W mm^-2 sr^-1], 0 off the
+    object."""
+    ex = np.asarray(exitance, np.float32)
+    batched = ex.ndim == 4
+    ex = ex if batched else ex[None]
+    flat = ex.reshape(*ex.shape[:2], -1)
+    samp = (flat[..., cv.texel] * cv.weight).sum(-1)  # (B, C, N_hit)
+    samp = samp * exit_radiance_factor(cv.cos_o, eta).astype(np.float32)
+    h, w = cv.hit.shape
+    img = np.zeros((*ex.shape[:2], h * w), np.float32)
+    img[..., cv.hit.reshape(-1)] = samp
+    img = img.reshape(*ex.shape[:2], h, w)
+    return img if batched else img[0]
+
+
+def rel_l2(x, ref, mask=None) -> float:
+    """``||x - ref||_2 / ||ref||_2`` over ``mask`` (last two axes; all when None)."""
+    a, r = np.asarray(x, np.float64), np.asarray(ref, np.float64)
+    if mask is not None:
+        m = np.broadcast_to(np.asarray(mask, bool), a.shape)
+        a, r = a[m], r[m]
+    nr = float(np.linalg.norm(r))
+    return float(np.linalg.norm(a - r)) / nr if nr > 0 else float(np.linalg.norm(a - r))
+
+
+# ---------------------------------------------------------------------------------------------
+# display
+
+
+def to_display(img: np.ndarray, scale: float | None = None) -> tuple[np.ndarray, float]:
+    """Tone map ``(C, h, w)`` (C = 3 shown as RGB, otherwise channel mean as grey) or a batch
+    ``(B, C, h, w)`` with one scale to 8-bit ``(..., h, w, 3)`` sRGB.
+
+    ``scale`` divides the linear values before the Reinhard curve ``2x / (1 + x)`` (default:
+    the 99.5th percentile of the positive values over everything). Returns ``(uint8, scale)``.
+    """
+    from torchsss.io import tone_map
+
+    a = np.asarray(img, np.float64)
+    if a.shape[-3] != 3:
+        a = np.repeat(a.mean(axis=-3, keepdims=True), 3, axis=-3)
+    if scale is None:
+        pos = a[a > 0]
+        scale = float(np.percentile(pos, 99.5)) if pos.size else 1.0
+    y = tone_map(a / scale, auto=False)
+    y = np.where(y <= 0.0031308, 12.92 * y, 1.055 * np.power(np.maximum(y, 0), 1 / 2.4) - 0.055)
+    out = np.clip(np.round(np.nan_to_num(y) * 255), 0, 255).astype(np.uint8)
+    return np.moveaxis(out, -3, -1), scale
+
+
+def write_gif(path, frames_u8: np.ndarray, fps: float = 10.0) -> None:
+    """Write ``(N, h, w, 3)`` uint8 frames as a looping GIF (atomically)."""
+    from PIL import Image
+
+    from torchsss.fileio import atomic_write
+
+    ims = [Image.fromarray(np.ascontiguousarray(f)) for f in frames_u8]
+    with atomic_write(path, "wb") as fh:
+        ims[0].save(fh, format="GIF", save_all=True, append_images=ims[1:],
+                    duration=int(round(1000 / fps)), loop=0)
+
+
+# ---------------------------------------------------------------------------------------------
+# the model, in onnxruntime
+
+
+class OnnxTransfer:
+    """An exported transfer model run in onnxruntime (CPU).
+
+    Args:
+        path: ``NAME.onnx`` (its sidecar ``NAME.json`` is read and validated).
+        threads: intra-op threads (default: onnxruntime's choice).
+
+    Attributes:
+        meta: the sidecar dict; ``texture_size``, ``channels``, ``eta`` from it.
+    """
+
+    def __init__(self, path, threads: int | None = None):
+        from torchsss.export import ort_session, read_sidecar
+
+        self.meta, self.path = read_sidecar(path)
+        self.session = ort_session(self.path, threads)
+        self.texture_size = tuple(self.meta["texture_size"])
+        self.channels = int(self.meta["channels"])
+        self.eta = self.meta.get("eta")
+
+    def __call__(self, flux) -> np.ndarray:
+        """``(C, H, W)`` or ``(B, C, H, W)`` flux entering [W] -> exitance [W mm^-2], same
+        shape; a wrong shape raises ``TorchSSSValueError`` naming the model's shape."""
+        from torchsss.export import run_onnx
+
+        x = np.asarray(flux, np.float32)
+        if x.ndim == 3:
+            return run_onnx(self.session, x[None])[0]
+        return run_onnx(self.session, x)
+
+
+# ---------------------------------------------------------------------------------------------
+# the whole chain
+
+
+def _rotate_z(v, angle: float, center) -> tuple:
+    c, s = math.cos(angle), math.sin(angle)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return tuple(R @ (np.asarray(v, np.float64) - center) + center)
+
+
+def orbit(light, atlas, n_frames: int) -> list:
+    """``n_frames`` copies of ``light`` turned about the vertical (z) axis through the object's
+    centre, one full turn (positions and directions rotate together)."""
+    c, _ = _bounds(atlas)
+    out = []
+    for k in range(int(n_frames)):
+        a = 2 * math.pi * k / n_frames
+        if isinstance(light, LaserSpot):
+            out.append(replace(light, origin_mm=_rotate_z(light.origin_mm, a, c),
+                               direction=_rotate_z(light.direction, a, np.zeros(3))))
+        elif isinstance(light, SpotLight):
+            out.append(replace(light, position_mm=_rotate_z(light.position_mm, a, c),
+                               direction=_rotate_z(light.direction, a, np.zeros(3))))
+        elif isinstance(light, ProjectedPattern):
+            out.append(replace(light, position_mm=_rotate_z(light.position_mm, a, c),
+                               look_at_mm=_rotate_z(light.look_at_mm, a, c)))
+        else:
+            out.append(replace(light, position_mm=_rotate_z(light.position_mm, a, c)))
+    return out
+
+
+def load_atlas_for_mesh(mesh_path, atlas_path=None, texture_size=None):
+    """The texel grid for a mesh: ``atlas_path``, else ``atlas.npz`` next to the mesh, else
+    the mesh's own UVs rasterized at ``texture_size`` (square only)."""
+    from torchsss.atlas import Atlas, build_atlas
+
+    fn = "load_atlas_for_mesh"
+    mesh_path = Path(mesh_path)
+    if not mesh_path.is_file():
+        raise RelightError(f"{fn}(): mesh must name an existing file; got {str(mesh_path)!r}")
+    if atlas_path is None and (mesh_path.parent / "atlas.npz").is_file():
+        atlas_path = mesh_path.parent / "atlas.npz"
+    if atlas_path is not None:
+        return Atlas.load(atlas_path)
+    if texture_size is None or texture_size[0] != texture_size[1]:
+        raise RelightError(f"{fn}(): no atlas.npz next to {str(mesh_path)!r}; pass the atlas "
+                           f"(--atlas) for texture size {texture_size}")
+    from torchsss.mesh import load_mesh
+
+    mesh, _ = load_mesh(mesh_path)
+    if getattr(getattr(mesh, "visual", None), "uv", None) is None:
+        raise RelightError(f"{fn}(): mesh {str(mesh_path)!r} must carry UVs (or pass --atlas); "
+                           f"it has none")
+    return build_atlas(mesh, texels_per_mm=1.0, resolution=int(texture_size[0]))
+
+
+def relight(model, atlas, light, out_dir, *, camera: Camera | None = None,
+            eta: float | None = None, frames: int = 0, fps: float = 8.0, truth=None,
+            shadows: bool = True, prefix: str = "", progress=None) -> dict:
+    """Relight one object with one light and write the images.
+
+    Args:
+        model: :class:`OnnxTransfer` (or any callable ``(B, C, H, W)`` flux -> exitance numpy).
+        atlas: the object's :class:`torchsss.atlas.Atlas` (its texel grid must be the model's).
+        light: a light (see :func:`illuminate`).
+        out_dir: folder for the outputs (created).
+        camera: default :func:`default_camera`.
+        eta: index of refraction for the Fresnel terms (default: the model's sidecar ``eta``).
+        frames: if > 0, also write ``PREFIXorbit.gif``: the light orbiting the object in that
+            many frames.
+        truth: optional callable ``(C, H, W)`` flux entering -> ``(C, H, W)`` exitance (the
+            ground-truth simulator); gives ``relight_rel_l2`` and the truth images.
+        shadows: cast shadow rays.
+        prefix: file name prefix.
+        progress: optional callable ``(str)`` told about each step.
+
+    Writes ``PREFIXflux.exr`` (model input, W), ``PREFIXexitance.exr`` (W mm^-2),
+    ``PREFIXimage.exr`` (radiance, W mm^-2 sr^-1) and ``PREFIXimage.png``; with ``truth`` also
+    ``PREFIXtruth_exitance.exr``, ``PREFIXtruth_image.exr/.png``, ``PREFIXerror.png``; and
+    ``PREFIXrelight.json`` with the settings, totals, timings and errors.
+
+    Returns:
+        the ``relight.json`` dict.
+    """
+    from torchsss.fileio import write_json
+    from torchsss.io import write_exr, write_png_preview
+
+    fn = "relight"
+    say = progress or (lambda s: None)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    H, W = atlas.mask.shape
+    ts = getattr(model, "texture_size", None)
+    C = int(getattr(model, "channels", 3))
+    if ts is not None and tuple(ts) != (H, W):
+        raise RelightError(f"{fn}(): the model's texture size {tuple(ts)} must be the atlas's "
+                           f"({H}, {W}); wrong mesh or atlas for this model")
+    if eta is None:
+        eta = getattr(model, "eta", None)
+    if eta is None:
+        raise RelightError(f"{fn}(): eta must be given (the model's sidecar has no eta)")
+    eta = float(eta)
+    camera = camera or default_camera(atlas)
+    names = _channel_names(getattr(model, "meta", {}).get("wavelengths_nm"), C)
+    timings = {}
+    t0 = time.perf_counter()
+    scene = scene_mesh(atlas)
+    say("illuminating the texels (ray-cast shadows)")
+    illum = illuminate(atlas, light, C, scene=scene, shadows=shadows)
+    flux = entering_flux(illum, atlas.area_mm2, eta)
+    t1 = time.perf_counter()
+    say("running the model in onnxruntime")
+    ex = np.asarray(model(flux[None]))[0]
+    t2 = time.perf_counter()
+    say("rendering the camera view")
+    cv = view(atlas, camera, scene=scene)
+    img = render(cv, ex, eta)
+    t3 = time.perf_counter()
+    timings.update(illuminate_s=t1 - t0, model_s=t2 - t1, render_s=t3 - t2)
+    write_exr(out / f"{prefix}flux.exr", flux, names, attrs={"units": "W", "eta": eta})
+    write_exr(out / f"{prefix}exitance.exr", ex, names, attrs={"units": "W mm^-2"})
+    img_names = ["R", "G", "B"] if C == 3 else names
+    write_exr(out / f"{prefix}image.exr", img, img_names, attrs={"units": "W mm^-2 sr^-1"})
+    u8, scale = to_display(img)
+    _write_png(out / f"{prefix}image.png", u8)
+    result = {
+        "light": _light_dict(light),
+        "camera": {k: _plain(v) for k, v in asdict(camera).items()},
+        "eta": eta,
+        "channels": names,
+        "texture_size": [H, W],
+        "flux_entering_w": flux.reshape(C, -1).sum(1).tolist(),
+        "exitance_total_w": (ex * np.asarray(atlas.area_mm2)[None]).reshape(C, -1).sum(
+            1).tolist(),
+        "display_scale": scale,
+        "radiance_conversion": "L = B F_t(cos_o, eta) / (pi (1 - F_dr,ext(eta)))",
+    }
+    if truth is not None:
+        say("ground truth: simulating the same illumination")
+        t4 = time.perf_counter()
+        ex_true = np.asarray(truth(flux), np.float32)
+        timings["truth_s"] = time.perf_counter() - t4
+        img_true = render(cv, ex_true, eta)
+        write_exr(out / f"{prefix}truth_exitance.exr", ex_true, names, attrs={"units":
+                                                                            "W mm^-2"})
+        write_exr(out / f"{prefix}truth_image.exr", img_true, img_names,
+                  attrs={"units": "W mm^-2 sr^-1"})
+        _write_png(out / f"{prefix}truth_image.png", to_display(img_true, scale)[0])
+        err = np.abs(img - img_true).sum(0) / max(float(img_true.sum(0).max()), 1e-30)
+        write_png_preview(out / f"{prefix}error.png", err[None], method="clamp", auto=False,
+                          srgb=False, cmap="magma")
+        result["relight_rel_l2"] = rel_l2(ex, ex_true, atlas.mask)
+        result["relight_image_rel_l2"] = rel_l2(img, img_true, cv.hit)
+    if frames and frames > 0:
+        say(f"orbit animation: {frames} frames")
+        t5 = time.perf_counter()
+        lights = orbit(light, atlas, frames)
+        fl = np.stack([entering_flux(illuminate(atlas, lt, C, scene=scene, shadows=shadows),
+                                     atlas.area_mm2, eta) for lt in lights])
+        exs = np.concatenate([np.asarray(model(fl[i:i + 4])) for i in range(0, frames, 4)])
+        imgs = render(cv, exs, eta)
+        write_gif(out / f"{prefix}orbit.gif", to_display(imgs)[0], fps=fps)
+        timings["orbit_s"] = time.perf_counter() - t5
+        result["orbit_frames"] = int(frames)
+    result["timings_s"] = {k: round(v, 4) for k, v in timings.items()}
+    write_json(out / f"{prefix}relight.json", result)
+    return result
+
+
+def _channel_names(wavelengths_nm, C: int) -> list[str]:
+    if wavelengths_nm and len(wavelengths_nm) == C:
+        return [f"L{int(round(w))}nm" for w in wavelengths_nm]
+    return [f"c{i}" for i in range(C)]
+
+
+def _write_png(path, u8: np.ndarray) -> None:
+    from PIL import Image
+
+    from torchsss.fileio import atomic_write
+
+    with atomic_write(path, "wb") as fh:
+        Image.fromarray(np.ascontiguousarray(u8)).save(fh, format="PNG")
+
