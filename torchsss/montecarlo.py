@@ -84,7 +84,8 @@ class MCResult:
             ``T_unscattered`` (photons that crossed without interacting).
         absorbed: weight deposited in the medium.
         roulette: net weight the roulette added (survivors' gain minus the losers' weight); zero
-            in expectation, and ``R_total + T_total + absorbed - roulette = 1`` to rounding.
+            in expectation, and ``R_total + T_total + absorbed - roulette = 1`` to rounding
+            (``roulette_stderr`` its standard error).
         R_specular: specular reflectance at entry, per *incident* photon (not in the tallies).
         x_edges, y_edges, exitance, exitance_stderr: optional ``(nx, ny)`` exitance through the
             top on an ``(x, y)`` grid [mm^-2] (``None`` when no grid was asked for).
@@ -115,6 +116,7 @@ class MCResult:
     absorbed: float
     absorbed_stderr: float
     roulette: float
+    roulette_stderr: float
     R_specular: float
     n_events: int
     seconds: float
@@ -574,6 +576,7 @@ def _simulate(fn, sigma_a, sigma_s, g, eta, thickness, photons, r_edges, theta, 
         T_total=float(sc[2][0]), T_total_stderr=float(sc[2][1]),
         T_unscattered=float(sc[3][0]), T_unscattered_stderr=float(sc[3][1]),
         absorbed=float(sc[4][0]), absorbed_stderr=float(sc[4][1]), roulette=float(sc[5][0]),
+        roulette_stderr=float(sc[5][1]),
         R_specular=R_sp, n_events=n_events, seconds=time.perf_counter() - t0, **ex,
     )
 
