@@ -304,12 +304,26 @@ class InclusionsField(MaterialField):
 # Constituents and presets
 # ---------------------------------------------------------------------------------------------
 
-# Jensen et al. 2001, Fig. 5, marble (R, G, B) [mm^-1].
-_MARBLE = Medium.rgb("marble", (0.0021, 0.0041, 0.0071), (2.19, 2.62, 3.00))
+
+def _as_list(x) -> list[float]:
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    return [float(v) for v in np.asarray(x, dtype=np.float64).ravel()]
+
+
+def _table_medium(name: str) -> Medium:
+    """A :mod:`torchsss.materials` preset as a :class:`Medium` (its R, G, B at RGB_NOMINAL_NM)."""
+    from torchsss import materials
+
+    m = materials.get(name)
+    return Medium.rgb(m.name, _as_list(m.sigma_a), _as_list(m.sigma_s_prime))
+
+
+# Jensen et al. 2001, Fig. 5, marble (R, G, B) [mm^-1], from torchsss.materials.
+_MARBLE = _table_medium("Marble")
 # Dark grey-green vein: illustrative, 25-60x the marble's absorption, 1.3x its scattering.
 _VEIN = Medium.rgb("marble vein", (0.05, 0.12, 0.30), (2.9, 3.4, 3.9))
-# Jensen et al. 2001, Fig. 5, whole milk (R, G, B) [mm^-1].
-_MILK = Medium.rgb("whole milk", (0.0011, 0.0024, 0.014), (2.55, 3.21, 3.77))
+_MILK = _table_medium("Wholemilk")  # Jensen et al. 2001, whole milk
 _INK = Medium.rgb("absorbing inclusion", (0.15, 0.35, 0.5), (1.2, 1.4, 1.6))
 _CHALK = Medium.rgb("scattering inclusion", (0.002, 0.003, 0.005), (9.0, 11.0, 13.0))
 
@@ -406,15 +420,9 @@ def make_field(name: str, *, seed: int = 0, wavelengths_nm=DEFAULT_WAVELENGTHS_N
                 f"{fn}(): name must be one of {preset_names()}; got {name!r}"
             )
         m = materials.get(mat_name)
-        med = Medium.rgb(mat_name, _as_list(m.sigma_a), _as_list(m.sigma_s_prime))
-        return HomogeneousField(name, eta=float(m.eta), wavelengths_nm=wl, seed=seed, medium=med)
+        return HomogeneousField(name, eta=float(m.eta), wavelengths_nm=wl, seed=seed,
+                                medium=_table_medium(mat_name))
     raise TorchSSSValueError(f"{fn}(): name must be one of {preset_names()}; got {name!r}")
-
-
-def _as_list(x) -> list[float]:
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return [float(v) for v in np.asarray(x, dtype=np.float64).ravel()]
 
 
 __all__ = [
