@@ -55,9 +55,10 @@ class TestHDRCamera:
         frac = np.mean(r == 0)
         assert frac == pytest.approx(0.8413, abs=4 * np.sqrt(0.84 * 0.16 / r.size))
         np.testing.assert_allclose(shot["sigma"][deep][r == 0], floor, rtol=1e-6)
-        # 1e-4 of saturation is measured to about 1%
+        # 1e-4 of saturation (100 e): unbiased, 4-sigma z-test on the mean of 50 texels
         mid = np.isclose(truth, 1e-4)
-        assert np.mean(shot["response"][mid]) == pytest.approx(1e-4, rel=0.01)
+        sd = np.sqrt(1e-4 / 1e6 + floor**2) / np.sqrt(mid.sum())
+        assert abs(np.mean(shot["response"][mid].astype(np.float64)) - 1e-4) < 4 * sd
         assert np.all(shot["response"] <= sat)
 
     def test_deterministic_with_seed(self):
