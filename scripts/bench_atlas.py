@@ -1,8 +1,11 @@
-"""Benchmark: atlas + texel rasterization of a ~100k-face mesh at 1024 x 1024 texels, the
-operators built on it, and the seam effect on a blurred field with and without the seam table.
+"""Benchmark: atlas + texel rasterization of a ~100k-face mesh at 1024 x 1024 texels with each
+parametrizer (xatlas and the built-in fast one), the operators built on it, and the seam effect
+on a blurred field with and without the seam table.
 
     .venv/bin/python scripts/bench_atlas.py [--mesh torus] [--faces 100000] [--resolution 1024]
-        [--k 7] [--threads 2] [--json]
+        [--k 7] [--threads 2] [--methods xatlas,fast] [--json]
+
+Prints one summary line per method, then the full results as JSON (only the JSON with --json).
 """
 
 from __future__ import annotations
@@ -57,45 +60,60 @@ def main() -> None:
     ap.add_argument("--fill", type=float, default=0.5, help="target fraction of valid texels")
     ap.add_argument("--k", type=int, default=7)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--methods", default="xatlas,fast",
+                    help="comma-separated build_atlas methods to time (default xatlas,fast)")
+    ap.add_argument("--skip-pairs", action="store_true", help="skip the vertex_pairs timing")
+    ap.add_argument("--json", action="store_true", help="print only the JSON")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
 
-    t = {}
     t0 = time.perf_counter()
     mesh = builtin(a.mesh, a.size_mm, n_faces=a.faces)
-    t["mesh_s"] = time.perf_counter() - t0
+    mesh_s = time.perf_counter() - t0
     tpm = math.sqrt(a.fill * a.resolution**2 / mesh.area)
-    t0 = time.perf_counter()
-    atlas = build_atlas(mesh, tpm, padding=2, resolution=a.resolution)
-    t["atlas_total_s"] = time.perf_counter() - t0
-    t["xatlas_s"] = atlas.info["parametrize_s"]
-    t["rasterize_and_maps_s"] = atlas.info["rasterize_s"]
-    t0 = time.perf_counter()
-    op.vertex_to_texel(atlas)
-    t["P_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    op.texel_to_vertex(atlas)
-    t["Q_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    table = op.seam_neighbour_table(atlas, a.k)
-    t[f"seam_table_k{a.k}_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    op.gutter_index(atlas.mask)
-    t["gutter_index_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    vp = op.vertex_pairs(atlas.mesh_vertices, 1.0, atlas.mesh_faces, geodesic=True)
-    t["vertex_pairs_r1mm_geodesic_s"] = time.perf_counter() - t0
-
     res = {
         "mesh": a.mesh, "faces": len(mesh.faces), "vertices": len(mesh.vertices),
-        "area_mm2": float(mesh.area), "texels_per_mm": tpm, "H": atlas.H, "W": atlas.W,
-        "valid_texels": atlas.n_valid, "charts": atlas.n_charts,
-        "texel_area_sum_rel_err": float(atlas.area_mm2.sum(dtype=np.float64) / mesh.area - 1),
-        "vertex_pairs": int(vp.index.shape[1]), "threads": a.threads,
-        "timings_s": {k: round(v, 3) for k, v in t.items()},
-        f"seam_effect_k{a.k}": seam_effect(atlas, table, a.k),
+        "area_mm2": float(mesh.area), "texels_per_mm": tpm, "threads": a.threads,
+        "mesh_s": round(mesh_s, 3), "methods": {},
     }
+    atlas = None
+    for method in a.methods.split(","):
+        t = {}
+        t0 = time.perf_counter()
+        atlas = build_atlas(mesh, tpm, padding=2, resolution=a.resolution, method=method)
+        t["atlas_total_s"] = time.perf_counter() - t0
+        t["parametrize_s"] = atlas.info["parametrize_s"]
+        t["rasterize_and_maps_s"] = atlas.info["rasterize_s"]
+        t0 = time.perf_counter()
+        op.vertex_to_texel(atlas)
+        t["P_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        op.texel_to_vertex(atlas)
+        t["Q_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        table = op.seam_neighbour_table(atlas, a.k)
+        t[f"seam_table_k{a.k}_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        op.gutter_index(atlas.mask)
+        t["gutter_index_s"] = time.perf_counter() - t0
+        res["methods"][method] = {
+            "H": atlas.H, "W": atlas.W, "valid_texels": atlas.n_valid, "charts": atlas.n_charts,
+            "texel_area_sum_rel_err": float(atlas.area_mm2.sum(dtype=np.float64) / mesh.area - 1),
+            "timings_s": {k: round(v, 3) for k, v in t.items()},
+            f"seam_effect_k{a.k}": seam_effect(atlas, table, a.k),
+        }
+    if not a.skip_pairs and atlas is not None:
+        t0 = time.perf_counter()
+        vp = op.vertex_pairs(atlas.mesh_vertices, 1.0, atlas.mesh_faces, geodesic=True)
+        res["vertex_pairs"] = int(vp.index.shape[1])
+        res["vertex_pairs_r1mm_geodesic_s"] = round(time.perf_counter() - t0, 3)
+    if not a.json:
+        for method, r in res["methods"].items():
+            tt = r["timings_s"]
+            print(f"{method:>6}: atlas total {tt['atlas_total_s']:.2f} s (parametrize "
+                  f"{tt['parametrize_s']:.2f} s + rasterize/maps {tt['rasterize_and_maps_s']:.2f}"
+                  f" s), {r['W']}x{r['H']}, {r['charts']} charts, {r['valid_texels']} valid "
+                  f"texels, area sum {100 * r['texel_area_sum_rel_err']:+.3f}%")
     print(json.dumps(res, indent=2))
 
 

@@ -160,16 +160,12 @@ def _face_charts_from_connectivity(faces: np.ndarray, n_vertices: int) -> np.nda
     return labels.astype(np.int64)
 
 
-def rasterize(uv: np.ndarray, faces: np.ndarray, H: int, W: int):
-    """Rasterize UV triangles at texel centres (vectorized in torch, no per-texel loop).
+def _raster_candidates(uv: np.ndarray, faces: np.ndarray, H: int, W: int):
+    """Every (texel, face) pair whose texel centre lies in the face's UV triangle (vectorized:
+    per-face bounding boxes expanded with ``repeat_interleave``).
 
-    Args:
-        uv: ``(V, 2)`` in [0, 1]; faces: ``(F, 3)``; H, W: the grid.
-
-    Returns:
-        ``(face_id (H, W) int64 (-1 empty), barycentric (H, W, 3) float64)``. A centre on an edge
-        shared by two faces goes to the face where it lies deepest (largest minimum barycentric),
-        ties to the lower face id, so every texel has exactly one face.
+    Returns ``(t, fidx, score, lam)`` torch tensors: flat texel index, face, the minimum
+    barycentric (> 0 strictly inside, ~0 on an edge) and the barycentrics ``(N, 3)``.
     """
     uvt = torch.as_tensor(np.asarray(uv, dtype=np.float64))
     f = torch.as_tensor(np.asarray(faces, dtype=np.int64))
@@ -187,10 +183,9 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, H: int, W: int):
     ny = (i1 - i0 + 1).clamp(min=0)
     count = nx * ny
     total = int(count.sum())
-    face_id = torch.full((H * W,), -1, dtype=torch.int64)
-    bary = torch.zeros((H * W, 3), dtype=torch.float64)
     if total == 0:
-        return face_id.view(H, W).numpy(), bary.view(H, W, 3).numpy()
+        e = torch.zeros(0, dtype=torch.int64)
+        return e, e, torch.zeros(0, dtype=torch.float64), torch.zeros((0, 3), dtype=torch.float64)
     fidx = torch.repeat_interleave(torch.arange(len(f)), count)
     start = torch.cumsum(count, 0) - count
     k = torch.arange(total) - start[fidx]
@@ -209,10 +204,17 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, H: int, W: int):
     score = torch.minimum(torch.minimum(l0, l1), l2)
     inside = ok_d & (score >= -1e-9)
     t = (ii * W + jj)[inside]
-    score = score[inside]
-    fin = fidx[inside]
     lam = torch.stack([l0, l1, l2], dim=1)[inside]
-    # One face per texel: deepest first, then the lowest face id.
+    return t, fidx[inside], score[inside], lam
+
+
+def _resolve_candidates(cand, H: int, W: int):
+    """One face per texel from :func:`_raster_candidates`: deepest first, then lowest face id."""
+    t, fin, score, lam = cand
+    face_id = torch.full((H * W,), -1, dtype=torch.int64)
+    bary = torch.zeros((H * W, 3), dtype=torch.float64)
+    if len(t) == 0:
+        return face_id.view(H, W).numpy(), bary.view(H, W, 3).numpy()
     best = torch.full((H * W,), -math.inf, dtype=torch.float64).scatter_reduce(
         0, t, score, reduce="amax")
     cand = score >= best[t]
@@ -224,6 +226,20 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, H: int, W: int):
     lam = lam[win].clamp(min=0.0)
     bary[t[win]] = lam / lam.sum(dim=1, keepdim=True)
     return face_id.view(H, W).numpy(), bary.view(H, W, 3).numpy()
+
+
+def rasterize(uv: np.ndarray, faces: np.ndarray, H: int, W: int):
+    """Rasterize UV triangles at texel centres (vectorized in torch, no per-texel loop).
+
+    Args:
+        uv: ``(V, 2)`` in [0, 1]; faces: ``(F, 3)``; H, W: the grid.
+
+    Returns:
+        ``(face_id (H, W) int64 (-1 empty), barycentric (H, W, 3) float64)``. A centre on an edge
+        shared by two faces goes to the face where it lies deepest (largest minimum barycentric),
+        ties to the lower face id, so every texel has exactly one face.
+    """
+    return _resolve_candidates(_raster_candidates(uv, faces, H, W), H, W)
 
 
 def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -264,19 +280,237 @@ def _xatlas(verts, faces, texels_per_mm, padding, resolution, max_iterations):
             np.asarray(uvs, np.float64), face_chart, int(a.height), int(a.width), info)
 
 
+# In-plane axes (u, v) for a face whose dominant normal axis is x, y or z, right-handed so a face
+# with a positive normal component projects counter-clockwise (v up); swapped for a negative one.
+_PLANE_AXES = np.array([[1, 2], [2, 0], [0, 1]])
+_FAST_MIN_FILL = 0.5      # split a chart whose area fills less of its bounding box than this
+_FAST_MIN_SPLIT_TEXELS = 16.0  # ... unless its box is at most this many texels on a side
+_FAST_MAX_ROUNDS = 64
+_AUTO_FAST_FACES = 50_000  # method="auto": "fast" at or above this many faces, else "xatlas"
+
+
+def _edge_face_pairs(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs of faces sharing an edge (consecutive faces around a non-manifold edge)."""
+    F = len(faces)
+    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    key = e[:, 0] * (int(faces.max()) + 1) + e[:, 1]
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    same = np.flatnonzero(ks[1:] == ks[:-1])
+    fof = np.repeat(np.arange(F), 3)[order]
+    return fof[same], fof[same + 1]
+
+
+def _components(n: int, fa: np.ndarray, fb: np.ndarray, group: np.ndarray) -> np.ndarray:
+    """Connected components of faces through shared edges whose two faces share ``group``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    keep = group[fa] == group[fb]
+    g = coo_matrix((np.ones(int(keep.sum())), (fa[keep], fb[keep])), shape=(n, n))
+    _, lab = connected_components(g, directed=False)
+    return lab.astype(np.int64)
+
+
+def _group_min_max(keys: np.ndarray, vals: np.ndarray, n: int):
+    """Per-group min and max of ``vals`` ``(N, D)`` (every group in ``range(n)`` non-empty)."""
+    order = np.argsort(keys, kind="stable")
+    starts = np.searchsorted(keys[order], np.arange(n))
+    v = vals[order]
+    return np.minimum.reduceat(v, starts, axis=0), np.maximum.reduceat(v, starts, axis=0)
+
+
+def _chart_frames(chart: np.ndarray, proj: np.ndarray, a3: np.ndarray, texels_per_mm: float):
+    """Each chart's projected corners in texels: isotropically scaled so the chart's texel area
+    is ``texels_per_mm^2`` times its 3D area, rotated to its principal axes (lying flat), and
+    shifted to start at 0. Returns ``(loc (F, 3, 2), w, h, fill, n_faces)`` per chart."""
+    n = int(chart.max()) + 1
+    e1, e2 = proj[:, 1] - proj[:, 0], proj[:, 2] - proj[:, 0]
+    a2 = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    A3 = np.bincount(chart, a3, n)
+    A2 = np.bincount(chart, a2, n)
+    ratio = np.where(A2 > 0, A3 / np.where(A2 > 0, A2, 1.0), 1.0).clip(1.0, 3.0)
+    scale = texels_per_mm * np.sqrt(ratio)
+    # principal axes of the area-weighted face centroids
+    c = proj.mean(axis=1)
+    wgt = a2 + 1e-300
+    sw = np.bincount(chart, wgt, n)
+    mx = np.bincount(chart, wgt * c[:, 0], n) / sw
+    my = np.bincount(chart, wgt * c[:, 1], n) / sw
+    dx, dy = c[:, 0] - mx[chart], c[:, 1] - my[chart]
+    cxx = np.bincount(chart, wgt * dx * dx, n)
+    cyy = np.bincount(chart, wgt * dy * dy, n)
+    cxy = np.bincount(chart, wgt * dx * dy, n)
+    theta = 0.5 * np.arctan2(2 * cxy, cxx - cyy)
+    keys = np.repeat(chart, 3)
+
+    def frame(th):
+        co, si, sc = np.cos(th)[chart, None], np.sin(th)[chart, None], scale[chart, None]
+        x = (co * proj[..., 0] + si * proj[..., 1]) * sc  # rotation by -th: orientation kept
+        y = (-si * proj[..., 0] + co * proj[..., 1]) * sc
+        xy = np.stack([x, y], -1)
+        lo, hi = _group_min_max(keys, xy.reshape(-1, 2), n)
+        return xy, lo, hi
+
+    # the principal axes or the projection's own axes, whichever gives the smaller box
+    _, lo0, hi0 = frame(np.zeros(n))
+    _, lo1, hi1 = frame(theta)
+    theta = np.where(np.prod(hi1 - lo1, axis=1) < np.prod(hi0 - lo0, axis=1), theta, 0.0)
+    lo, hi = np.where((theta == 0)[:, None], lo0, lo1), np.where((theta == 0)[:, None], hi0, hi1)
+    tall = (hi[:, 1] - lo[:, 1]) > (hi[:, 0] - lo[:, 0])
+    xy, lo, hi = frame(theta + tall * (0.5 * np.pi))
+    loc = xy - lo[chart][:, None, :]
+    w, h = hi[:, 0] - lo[:, 0], hi[:, 1] - lo[:, 1]
+    fill = A2 * scale**2 / np.maximum(w * h, 1e-300)
+    return loc, w, h, fill, np.bincount(chart, minlength=n)
+
+
+def _split_charts(chart, split, loc, fa, fb):
+    """Bisect the charts flagged in ``split`` across the longer side of their face-centroid
+    range, then re-split everything into edge-connected components."""
+    n = int(chart.max()) + 1
+    c = loc.mean(axis=1)
+    lo, hi = _group_min_max(chart, c, n)
+    ax = ((hi - lo)[:, 1] > (hi - lo)[:, 0]).astype(np.int64)
+    mid = 0.5 * (lo + hi)[np.arange(n), ax]
+    side = c[np.arange(len(chart)), ax[chart]] > mid[chart]
+    group = chart * 2 + (side & split[chart])
+    return _components(len(chart), fa, fb, group)
+
+
+def _shelf_pack(bw: np.ndarray, bh: np.ndarray, width: int):
+    """First-fit decreasing-height shelf packing of integer boxes into a strip ``width`` wide.
+    Returns ``(ox, oy, used_w, used_h)``; a Python loop over charts (not faces)."""
+    order = np.argsort(-bh, kind="stable")
+    ox = np.zeros(len(bw), np.int64)
+    oy = np.zeros(len(bw), np.int64)
+    shelf_y, shelf_h, shelf_x = [], [], []
+    top = 0
+    for c in order.tolist():
+        w, h = int(bw[c]), int(bh[c])
+        for s in range(len(shelf_x)):
+            if shelf_x[s] + w <= width and h <= shelf_h[s]:
+                break
+        else:
+            shelf_y.append(top)
+            shelf_h.append(h)
+            shelf_x.append(0)
+            top += h
+            s = len(shelf_x) - 1
+        ox[c], oy[c] = shelf_x[s], shelf_y[s]
+        shelf_x[s] += w
+    used_w = int((ox + bw).max()) if len(bw) else 0
+    return ox, oy, used_w, top
+
+
+def _fast_pack(w, h, padding, resolution, texels_per_mm):
+    """Pack chart boxes (``ceil`` of their size + 1 + the gutter, so at least ``padding`` empty
+    texels separate two charts) into one atlas. Returns ``(ox, oy, H, W)``: a chart's
+    texel-space origin is ``(ox + padding, oy + padding)``."""
+    bw = np.ceil(w).astype(np.int64) + 1 + padding
+    bh = np.ceil(h).astype(np.int64) + 1 + padding
+    if resolution is not None:
+        ox, oy, used_w, used_h = _shelf_pack(bw, bh, resolution - padding)
+        if used_h + padding > resolution or used_w + padding > resolution:
+            raise AtlasError(
+                f"build_atlas(): texels_per_mm must fit the charts into one {resolution}x"
+                f"{resolution} atlas; got a {used_w + padding}x{used_h + padding} packing at "
+                f"texels_per_mm={texels_per_mm:g} (lower it, or raise resolution)")
+        return ox, oy, resolution, resolution
+    side = max(int(bw.max()), int(math.ceil(math.sqrt(float((bw * bh).sum())))))
+    while True:
+        ox, oy, used_w, used_h = _shelf_pack(bw, bh, side)
+        if used_h <= side:
+            return ox, oy, used_h + padding, used_w + padding
+        side = int(math.ceil(side * 1.03))
+
+
+def _conflict_charts(cand, chart: np.ndarray, H: int, W: int) -> np.ndarray:
+    """Charts with a texel centre strictly inside two of their faces (a self-overlapping
+    projection), from :func:`_raster_candidates`."""
+    t, fin, score, _ = cand
+    strict = score > 1e-7
+    ts = t[strict]
+    cnt = torch.bincount(ts, minlength=H * W)
+    bad = fin[strict][cnt[ts] > 1].numpy()
+    return np.unique(chart[bad])
+
+
+def _fast(verts, faces, texels_per_mm, padding, resolution):
+    """The built-in parametrizer (``method="fast"``): see :func:`build_atlas`."""
+    F = len(faces)
+    tri = verts[faces]
+    cr = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    a3 = 0.5 * np.linalg.norm(cr, axis=1)
+    axis = np.abs(cr).argmax(axis=1)
+    neg = cr[np.arange(F), axis] < 0
+    ia = _PLANE_AXES[axis]
+    ia = np.where(neg[:, None], ia[:, ::-1], ia)
+    proj = np.take_along_axis(tri, np.repeat(ia[:, None, :], 3, axis=1), axis=2)  # (F, 3, 2)
+    fa, fb = _edge_face_pairs(faces)
+    chart = _components(F, fa, fb, axis * 2 + neg)
+    n_label_charts = int(chart.max()) + 1
+    n_fill_splits = n_overlap_splits = 0
+    V = len(verts)
+    for _ in range(_FAST_MAX_ROUNDS):
+        loc, w, h, fill, nf = _chart_frames(chart, proj, a3, texels_per_mm)
+        split = (fill < _FAST_MIN_FILL) & (np.maximum(w, h) > _FAST_MIN_SPLIT_TEXELS) & (nf > 1)
+        if split.any():
+            n_fill_splits += int(split.sum())
+            chart = _split_charts(chart, split, loc, fa, fb)
+            continue
+        ox, oy, H, W = _fast_pack(w, h, padding, resolution, texels_per_mm)
+        if H * W > _MAX_TEXELS:
+            raise AtlasError(f"build_atlas(): the atlas must have at most {_MAX_TEXELS} texels; "
+                             f"got {H}x{W} at texels_per_mm={texels_per_mm:g}")
+        # texel space: x = column, y = row (down); the chart's v axis points up
+        x = loc[..., 0] + (ox + padding)[chart, None]
+        y = (h[chart, None] - loc[..., 1]) + (oy + padding)[chart, None]
+        key = (np.repeat(chart, 3) * V + faces.reshape(-1))
+        ukey, first, inv = np.unique(key, return_index=True, return_inverse=True)
+        uv = np.stack([x.reshape(-1)[first] / W, 1.0 - y.reshape(-1)[first] / H], axis=1)
+        afaces = inv.reshape(F, 3).astype(np.int64)
+        t_r = time.perf_counter()
+        cand = _raster_candidates(uv, afaces, H, W)
+        bad = _conflict_charts(cand, chart, H, W)
+        if len(bad) == 0:
+            face_id, bary = _resolve_candidates(cand, H, W)
+            raster_s = time.perf_counter() - t_r
+            break
+        n_overlap_splits += len(bad)
+        split = np.zeros(int(chart.max()) + 1, bool)
+        split[bad] = True
+        chart = _split_charts(chart, split, loc, fa, fb)
+    else:
+        raise AtlasError(f"build_atlas(): the fast parametrization must separate every "
+                         f"self-overlapping chart within {_FAST_MAX_ROUNDS} rounds; it did not "
+                         f"(use method='xatlas')")
+    info = {"uv_source": "fast", "fast_label_charts": n_label_charts,
+            "fast_fill_splits": n_fill_splits, "fast_overlap_splits": n_overlap_splits}
+    return ((ukey % V).astype(np.int64), afaces, uv.clip(0.0, 1.0), chart, H, W, info,
+            (face_id, bary), raster_s)
+
+
 def build_atlas(mesh, texels_per_mm: float, padding: int = 2, *, resolution: int | None = None,
-                use_mesh_uv: bool = True, max_iterations: int | None = None) -> Atlas:
+                use_mesh_uv: bool = True, max_iterations: int | None = None,
+                method: str = "xatlas") -> Atlas:
     """Parametrize a mesh and rasterize its atlas into texel maps.
 
     Args:
         mesh: a ``trimesh.Trimesh`` in mm (see :func:`torchsss.mesh.load_mesh`).
         texels_per_mm: texel density along the surface (texels per mm).
-        padding: gutter between charts, in texels (xatlas only).
-        resolution: force a square ``resolution x resolution`` grid (xatlas packs into it and
-            raises if ``texels_per_mm`` does not fit); default: the size xatlas needs, or for
-            the mesh's own UVs ``ceil(texels_per_mm * sqrt(area_3d / area_uv))``.
+        padding: gutter between charts, in texels (xatlas and fast).
+        resolution: force a square ``resolution x resolution`` grid (the charts are packed into
+            it; raises if ``texels_per_mm`` does not fit); default: the size the packer needs, or
+            for the mesh's own UVs ``ceil(texels_per_mm * sqrt(area_3d / area_uv))``.
         use_mesh_uv: keep the mesh's own UVs (``mesh.visual.uv``) when it has them.
         max_iterations: xatlas chart-growing iterations (``ChartOptions.max_iterations``).
+        method: parametrizer for a mesh without UVs: ``"xatlas"`` (default), ``"fast"`` (the
+            built-in one: faces grouped by the dominant axis of their normal, charts = edge-
+            connected groups, each projected on its axis plane, scaled so its texel area is
+            ``texels_per_mm^2`` times its 3D area, split where it fills less than half its box or
+            overlaps itself, shelf-packed; seconds on 100k faces where xatlas takes tens), or
+            ``"auto"`` (``"fast"`` from 50,000 faces up, else ``"xatlas"``).
 
     Returns:
         :class:`Atlas`.
@@ -300,6 +534,13 @@ def build_atlas(mesh, texels_per_mm: float, padding: int = 2, *, resolution: int
                          f"(F, 3); got {type(mesh).__name__}")
     if not np.isfinite(verts).all():
         raise AtlasError(f"{fn}(): mesh vertices must be finite; got non-finite values")
+    if method not in ("xatlas", "fast", "auto"):
+        raise AtlasError(f"{fn}(): method must be one of 'xatlas', 'fast', 'auto'; got "
+                         f"{method!r}")
+    if method == "auto":
+        method = "fast" if len(mfaces) >= _AUTO_FAST_FACES else "xatlas"
+    raster = None
+    raster_s = 0.0
     t0 = time.perf_counter()
     mesh_uv = getattr(getattr(mesh, "visual", None), "uv", None)
     if use_mesh_uv and mesh_uv is not None and len(mesh_uv) == len(verts):
@@ -321,6 +562,14 @@ def build_atlas(mesh, texels_per_mm: float, padding: int = 2, *, resolution: int
         H = W = resolution or int(math.ceil(texels_per_mm * math.sqrt(a_3d / a_uv)))
         mesh_vertices, _, vmapping = weld(verts, faces)
         info = {"uv_source": "mesh", "n_charts": int(face_chart.max()) + 1}
+    elif method == "fast":
+        wv, wf, _ = weld(verts, mfaces)
+        vmap0, faces, uv, face_chart, H, W, info, raster, raster_s = _fast(
+            wv, wf, texels_per_mm, padding, resolution)
+        info["n_charts"] = int(face_chart.max()) + 1
+        vmapping = vmap0
+        mesh_vertices = wv
+        atlas_verts = wv[vmapping]
     else:
         wv, wf, _ = weld(verts, mfaces)
         vmap0, faces, uv, face_chart, H, W, info = _xatlas(
@@ -331,10 +580,10 @@ def build_atlas(mesh, texels_per_mm: float, padding: int = 2, *, resolution: int
     if H * W > _MAX_TEXELS:
         raise AtlasError(f"{fn}(): the atlas must have at most {_MAX_TEXELS} texels; got "
                          f"{H}x{W} at texels_per_mm={texels_per_mm:g}")
-    t1 = time.perf_counter()
+    t1 = time.perf_counter() - raster_s  # the fast path rasterizes while checking overlaps
     mesh_faces = vmapping[faces]
 
-    face_id, bary = rasterize(uv, faces, H, W)
+    face_id, bary = raster if raster is not None else rasterize(uv, faces, H, W)
     mask = face_id >= 0
     fid = face_id[mask]
     lam = bary[mask]

@@ -10,7 +10,8 @@ def register(subparsers) -> None:
         "atlas",
         help="build a UV atlas and its texel maps (mask, position, normal, area, ...) as .npz",
         description=(
-            "Parametrize MESH (its own UVs if it has them, else xatlas), rasterize the atlas "
+            "Parametrize MESH (its own UVs if it has them, else --method: xatlas or the "
+            "built-in fast one), rasterize the atlas "
             "into texel maps and write them to an .npz (keys: mask, position [mm], normal, "
             "area_mm2, face_id, barycentric, chart_id, uv, faces, vertices, vmapping, ...). "
             "MESH is a file (OBJ, PLY, STL, GLB/glTF, OFF; lengths in mm unless --scale) or "
@@ -33,7 +34,10 @@ def register(subparsers) -> None:
     p.add_argument("--faces", type=int, default=5000,
                    help="approximate triangle count of a builtin:NAME mesh (default 5000)")
     p.add_argument("--no-mesh-uv", action="store_true",
-                   help="ignore the mesh's own UVs and parametrize with xatlas")
+                   help="ignore the mesh's own UVs and parametrize with --method")
+    p.add_argument("--method", choices=("xatlas", "fast", "auto"), default="xatlas",
+                   help="parametrizer for a mesh without UVs: xatlas (default), fast (built-in "
+                   "axis-projection charts, seconds on 100k faces), auto (fast from 50k faces)")
     p.add_argument("--compress", action="store_true", help="write a compressed .npz")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=run)
@@ -50,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         mesh, report = load_mesh(args.mesh, scale=args.scale)
     atlas = build_atlas(mesh, args.texels_per_mm, padding=args.padding,
-                        resolution=args.resolution, use_mesh_uv=not args.no_mesh_uv)
+                        resolution=args.resolution, use_mesh_uv=not args.no_mesh_uv,
+                        method=args.method)
     atlas.save(args.out, compress=args.compress)
     if args.preview:
         write_preview(atlas, args.preview)
