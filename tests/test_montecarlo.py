@@ -224,3 +224,13 @@ def test_cuda_h_function():
     r = mc.simulate_halfspace(0.1, 0.9, 0.0, 1.0, 200_000, seed=7, device="cuda")
     assert abs(zscore(r.R_total, exact_reflectance(0.9, 1.0), r.R_total_stderr)) < Z_MAX
     assert r.energy_balance == pytest.approx(1.0, abs=1e-12)
+
+
+@pytest.mark.slow
+def test_compiled_kernel_h_function():
+    # the torch.compile path (used from 1e6 photons on) runs the same physics
+    r = mc.simulate_halfspace(0.1, 0.9, 0.0, 1.0, 200_000, seed=8, compile=True)
+    assert abs(zscore(r.R_total, exact_reflectance(0.9, 1.0), r.R_total_stderr)) < Z_MAX
+    assert r.energy_balance == pytest.approx(1.0, abs=1e-12)
+    s = mc.simulate_slab(1.0, 9.0, 0.75, 1.0, 0.2, 100_000, seed=9, compile=True)
+    assert abs(zscore(s.T_total, 0.66096, s.T_total_stderr, 0.5e-5)) < Z_MAX

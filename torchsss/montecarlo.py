@@ -464,7 +464,7 @@ def _simulate(fn, sigma_a, sigma_s, g, eta, thickness, photons, r_edges, theta, 
                         roulette_threshold, roulette_chance], dtype=f64, device=device)
     if compile == "auto":
         compile = photons >= 1_000_000
-    k = int(events_per_call) if events_per_call is not None else (4 if compile else 1)
+    k = int(events_per_call) if events_per_call is not None else 1
     kernel = _get_kernel(slab, use_hg, matched, k, bool(compile))
     n_events = torch.zeros((), dtype=torch.int64, device=device)
 
@@ -612,8 +612,8 @@ def simulate_halfspace(sigma_a: float, sigma_s: float, g: float, eta: float, pho
         compile: run the kernel through ``torch.compile`` (one fused loop per call; the first
             call of a process compiles for 10-30 s on a CPU); ``"auto"`` compiles from 1e6
             photons on.
-        events_per_call: events per slot per kernel call (default 4 compiled, 1 eager); a photon
-            that dies mid-call waits for the next call to be replaced.
+        events_per_call: events per slot per kernel call (default 1; more unrolls the loop, which
+            measured no faster here); a photon that dies mid-call waits for the next call.
 
     Returns:
         :class:`MCResult`.
