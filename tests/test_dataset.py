@@ -126,7 +126,7 @@ class TestResume:
         stale.write_bytes(b"half a file")
         with pytest.raises(DatasetError, match="manifest.json; it is missing .*resume"):
             read_manifest(root)
-        s = simulate_dataset(root, **ARGS)
+        s = simulate_dataset(root, **ARGS, workers=2)  # channels 0, 1, 2 in two processes
         assert s["written"] == 3
         assert not stale.exists()
         for i, data in ref.items():

@@ -137,7 +137,7 @@ def simulate_dataset(out_dir, *, object: str = "sphere", material: str = "marble
                      texels_per_mm: float = 1.0, wavelengths_nm=DEFAULT_WAVELENGTHS_NM,
                      flux_w: float = 1.0e-3, camera: HDRCamera | None = None,
                      view_dirs=None, fresnel_method: str = "polynomial", preview: bool = True,
-                     progress: bool = True) -> dict:
+                     progress: bool = True, workers: int = 1) -> dict:
     """Simulate laser impulses on an object and write an impulse dataset v1 folder.
 
     Args:
@@ -156,6 +156,8 @@ def simulate_dataset(out_dir, *, object: str = "sphere", material: str = "marble
         fresnel_method: F_dr used for the boundary factor A.
         preview: write ``preview.png`` (material maps and a few log tone-mapped responses).
         progress: tqdm bar on stderr.
+        workers: channels solved in parallel (forked processes; each holds one factorization,
+            about 1 GB at 100k voxels). Results do not depend on it.
 
     Returns:
         a summary dict (``root``, ``manifest``, counts, timings in s, voxel count).
@@ -269,35 +271,21 @@ def simulate_dataset(out_dir, *, object: str = "sphere", material: str = "marble
 
     todo = [e for e in plan if not done(e)]
     bar = _progress(len(plan), len(plan) - len(todo), progress)
-    stats = {"saturated_texels": 0, "below_floor_texels": 0}
-    factor_s = []
+    job = _ChannelJob(root, sim, cam, visible, wl, int(seed))
+    channels = [c for c in range(len(wl)) if any(e["channel"] == c for e in todo)]
+    per_channel = {c: [e for e in todo if e["channel"] == c] for c in channels}
     t_solve = time.perf_counter()
-    for c in range(len(wl)):
-        ents = [e for e in todo if e["channel"] == c]
-        for s in range(0, len(ents), _BATCH):
-            batch = ents[s:s + _BATCH]
-            R = sim.impulse_responses(c, [e["hit_texel"] for e in batch],
-                                      [e["flux"] for e in batch])
-            for e, r in zip(batch, R, strict=True):
-                k = int(e["id"])
-                attrs = {"id": e["id"], "channel": c, "wavelength_nm": wl[c],
-                         "flux_w": float(e["flux"]), "units": "W mm^-2"}
-                write_exr(root / e["truth"], r[None].astype(np.float32), ["response"],
-                          attrs=attrs)
-                shot = cam.capture(r, visible, np.random.default_rng([int(seed), k]))
-                stats["saturated_texels"] += shot["saturated"]
-                stats["below_floor_texels"] += shot["below_floor"]
-                img = np.stack([shot["response"], shot["mask"].astype(np.float32), shot["sigma"]])
-                write_exr(root / e["file"], img, ["response", "mask", "sigma"],
-                          attrs={**attrs, "saturation": float(shot["saturation"]),
-                                 "noise_floor": float(shot["noise_floor"])})
-                bar.update(1)
-        if ents:
-            factor_s.append(sim.solver(c).factor_seconds)
-        sim.release(c)
+    results = []
+    if workers > 1 and len(channels) > 1:
+        results = _run_parallel(job, per_channel, min(int(workers), len(channels)), bar)
+    else:
+        for c in channels:
+            results.append(job(c, per_channel[c], bar.update))
     bar.close()
+    stats = {"saturated_texels": sum(r["saturated"] for r in results),
+             "below_floor_texels": sum(r["below_floor"] for r in results)}
     timings["solve_s"] = time.perf_counter() - t_solve
-    timings["factor_s"] = factor_s
+    timings["factor_s"] = [r["factor_s"] for r in results]
 
     manifest = {
         "format": "torchsss-impulse-dataset", "version": 1, "mesh": "mesh.ply",
@@ -317,6 +305,79 @@ def simulate_dataset(out_dir, *, object: str = "sphere", material: str = "marble
             "written": len(todo), "voxels": grid.num_voxels, "texture_size": [H, W],
             "valid_texels": int(sim.valid.size), "visible_texels": int(visible.sum()),
             "timings": timings, **stats}
+
+
+class _ChannelJob:
+    """Solve and write every pending impulse of one channel (factorize once, batches of RHS)."""
+
+    def __init__(self, root, sim, cam, visible, wl, seed):
+        self.root, self.sim, self.cam, self.visible, self.wl, self.seed = (
+            root, sim, cam, visible, wl, seed)
+
+    def __call__(self, c: int, ents: list[dict], tick) -> dict:
+        from torchsss.io import write_exr
+
+        out = {"channel": c, "saturated": 0, "below_floor": 0}
+        for s in range(0, len(ents), _BATCH):
+            batch = ents[s:s + _BATCH]
+            R = self.sim.impulse_responses(c, [e["hit_texel"] for e in batch],
+                                           [e["flux"] for e in batch])
+            for e, r in zip(batch, R, strict=True):
+                k = int(e["id"])
+                attrs = {"id": e["id"], "channel": c, "wavelength_nm": self.wl[c],
+                         "flux_w": float(e["flux"]), "units": "W mm^-2"}
+                write_exr(self.root / e["truth"], r[None].astype(np.float32), ["response"],
+                          attrs=attrs)
+                # noise seeded per impulse: a resumed run draws what an uninterrupted one would
+                shot = self.cam.capture(r, self.visible, np.random.default_rng([self.seed, k]))
+                out["saturated"] += shot["saturated"]
+                out["below_floor"] += shot["below_floor"]
+                img = np.stack([shot["response"], shot["mask"].astype(np.float32), shot["sigma"]])
+                write_exr(self.root / e["file"], img, ["response", "mask", "sigma"],
+                          attrs={**attrs, "saturation": float(shot["saturation"]),
+                                 "noise_floor": float(shot["noise_floor"])})
+                tick(1)
+        out["factor_s"] = self.sim.solver(c).factor_seconds
+        self.sim.release(c)
+        return out
+
+
+_JOB = None  # the job and progress counter a forked worker inherits
+_COUNTER = None
+
+
+def _tick(n: int) -> None:
+    with _COUNTER.get_lock():
+        _COUNTER.value += n
+
+
+def _worker(args):
+    c, ents = args
+    return _JOB(c, ents, _tick)
+
+
+def _run_parallel(job, per_channel: dict, workers: int, bar) -> list[dict]:
+    """Channels in ``workers`` forked processes (each factorizes its own channel)."""
+    import multiprocessing as mp
+
+    global _JOB, _COUNTER
+    ctx = mp.get_context("fork")
+    counter = ctx.Value("i", 0)
+    _JOB, _COUNTER = job, counter
+    try:
+        with ctx.Pool(workers) as pool:
+            res = pool.map_async(_worker, list(per_channel.items()), chunksize=1)
+            start = bar.n
+            while not res.ready():
+                res.wait(0.5)
+                bar.n = start + counter.value
+                bar.refresh()
+            out = res.get()
+    finally:
+        _JOB, _COUNTER = None, None
+    bar.n = start + counter.value
+    bar.refresh()
+    return out
 
 
 def _preview(root: Path, sim: SurfaceSimulator, plan: list[dict], wl: list[float]) -> None:
