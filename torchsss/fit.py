@@ -116,7 +116,7 @@ class ModelConfig:
     max_pairs: int = 20_000_000
     homogeneous: bool = False
     residuals: bool = True
-    pair_residual: bool = True
+    pair_residual: bool = False
     vertex_residual: bool = True
     texel_residual: bool = True
     modulation: bool = True

@@ -234,6 +234,7 @@ class PhysicalPrior(nn.Module):
         ``d`` any shape [mm]. Without ``channel`` returns ``(C, *d.shape)``; with a long tensor
         ``channel`` of ``d``'s shape returns ``g_{channel}(d)`` elementwise.
         """
+        K = self.radial_knots
         if self.radial is None:
             if channel is None:
                 return d.new_zeros((self.channels, *d.shape))
@@ -244,8 +245,10 @@ class PhysicalPrior(nn.Module):
             g0 = self.radial.index_select(1, flat0)
             g1 = self.radial.index_select(1, flat0 + 1)
             return (g0 + (g1 - g0) * flatf).reshape(self.channels, *d.shape)
-        g0 = self.radial[channel, i0]
-        g1 = self.radial[channel, i0 + 1]
+        flat = (channel * K + i0).reshape(-1)
+        rf = self.radial.reshape(-1)
+        g0 = rf.index_select(0, flat).reshape(d.shape)
+        g1 = rf.index_select(0, flat + 1).reshape(d.shape)
         return g0 + (g1 - g0) * f
 
     def extra_repr(self) -> str:
@@ -487,17 +490,21 @@ class GlobalTransfer(_TexelSpace):
         """``T[channel, pair]`` elementwise for long tensors of one shape (same arithmetic as
         ``values()``, computed only where asked)."""
         la_v, ls_v = self.vertex_log_params()
-        u, v = self.pair_u[pair], self.pair_v[pair]
-        la = 0.5 * (la_v[channel, u] + la_v[channel, v])
-        ls = 0.5 * (ls_v[channel, u] + ls_v[channel, v])
-        d = self.pair_dist[pair]
+        V = self.n_vertices
+        fu = channel * V + self.pair_u.index_select(0, pair)
+        fv = channel * V + self.pair_v.index_select(0, pair)
+        la_f, ls_f = la_v.reshape(-1), ls_v.reshape(-1)
+        la = 0.5 * (la_f.index_select(0, fu) + la_f.index_select(0, fv))
+        ls = 0.5 * (ls_f.index_select(0, fu) + ls_f.index_select(0, fv))
+        d = self.pair_dist.index_select(0, pair)
         rd = _dipole_rd(d, la.exp(), ls.exp(), self.prior.eta())
         logres = self.prior.radial_log(d, channel)
         if self.vertex_residual is not None:
-            a = self.vertex_residual
-            logres = logres + a[channel, u] + a[channel, v]
+            a = self.vertex_residual.reshape(-1)
+            logres = logres + a.index_select(0, fu) + a.index_select(0, fv)
         if self.pair_residual is not None:
-            logres = logres + self.pair_residual[channel, pair]
+            logres = logres + self.pair_residual.reshape(-1).index_select(
+                0, channel * self.n_pairs + pair)
         return rd * logres.exp()
 
     def apply_valid(self, Ev: torch.Tensor, T: torch.Tensor | None = None) -> torch.Tensor:
@@ -538,10 +545,10 @@ class GlobalTransfer(_TexelSpace):
         first = torch.cumsum(count, 0) - count
         e = torch.arange(rep.numel(), device=texel.device) - first[rep] + start[rep]
         imp = corner_imp[rep]
-        T = self.values_at(self.edge_pair[e], channel[imp])
-        flat = imp * V + self.edge_dst[e]
-        M = b.new_zeros(n * V).scatter_add(0, flat, b[rep] * T).reshape(n, V)
-        Mt = M[:, self.texel_vertices.reshape(-1)].reshape(n, N, 3)
+        T = self.values_at(self.edge_pair.index_select(0, e), channel.index_select(0, imp))
+        flat = imp * V + self.edge_dst.index_select(0, e)
+        M = b.new_zeros(n * V).scatter_add(0, flat, b.index_select(0, rep) * T).reshape(n, V)
+        Mt = M.index_select(1, self.texel_vertices.reshape(-1)).reshape(n, N, 3)
         return (Mt * self.texel_weights).sum(-1)
 
     def extra_repr(self) -> str:
@@ -689,21 +696,22 @@ class LocalTransfer(_TexelSpace):
         ptr[1:] = torch.cumsum(torch.bincount(s_all, minlength=N), 0)
         self.register_buffer("inv_ptr", ptr, persistent=False)
 
-    def _entry_values(self, la_t, ls_t, la_s, ls_s, d, h, j, channel, t):
-        """Kernel values for entries given elementwise; the 3x3 slots use the footprint rule."""
+    def _entry_values(self, la_t, ls_t, la_s, ls_s, d, h, j, channel, flat_ctj):
+        """Kernel values for entries given elementwise (``flat_ctj`` indexes the flattened
+        ``(C, N, k*k)`` residual); the 3x3 slots use the footprint rule."""
         la = 0.5 * (la_t + la_s)
         ls = 0.5 * (ls_t + ls_s)
         eta = self.prior.eta()
-        fp = self.fp_slot[j]
+        fp = self.fp_slot.index_select(0, j)
         center = _dipole_rd(d, la.exp(), ls.exp(), eta)
         foot = dipole_footprint_rd(
-            d, h, self.slot_cos[j], self.slot_sin[j], la.exp(), ls.exp(), eta,
-            self.footprint_samples,
+            d, h, self.slot_cos.index_select(0, j), self.slot_sin.index_select(0, j), la.exp(),
+            ls.exp(), eta, self.footprint_samples,
         )
         val = torch.where(fp, foot, center)
         logres = self.prior.radial_log(d, channel)
         if self.texel_residual is not None:
-            logres = logres + self.texel_residual[channel, t, j]
+            logres = logres + self.texel_residual.reshape(-1).index_select(0, flat_ctj)
         return val * logres.exp()
 
     def weights(self) -> torch.Tensor:
@@ -769,11 +777,14 @@ class LocalTransfer(_TexelSpace):
         rep = torch.repeat_interleave(torch.arange(n, device=texel.device), count)
         first = torch.cumsum(count, 0) - count
         e = torch.arange(rep.numel(), device=texel.device) - first[rep] + start[rep]
-        t, j = self.inv_t[e], self.inv_j[e]
-        c, s = channel[rep], texel[rep]
-        la, ls = self.prior.texel_log_params()
+        t, j = self.inv_t.index_select(0, e), self.inv_j.index_select(0, e)
+        c, s = channel.index_select(0, rep), texel.index_select(0, rep)
+        la, ls = (m.reshape(-1) for m in self.prior.texel_log_params())
+        ft, fs, tj = c * N + t, c * N + s, t * self.kernel_size**2 + j
         val = self._entry_values(
-            la[c, t], ls[c, t], la[c, s], ls[c, s], self.dist[t, j], self.h_src[t, j], j, c, t
+            la.index_select(0, ft), ls.index_select(0, ft), la.index_select(0, fs),
+            ls.index_select(0, fs), self.dist.reshape(-1).index_select(0, tj),
+            self.h_src.reshape(-1).index_select(0, tj), j, c, ft * self.kernel_size**2 + j,
         )
         out = val.new_zeros(n * N).scatter_add(0, rep * N + t, val)
         return out.reshape(n, N)

@@ -1,0 +1,147 @@
+"""Fit benchmark on the simulator's built-in inhomogeneous object.
+
+Fits three models to the same impulses with the same held-out laser positions and prints, for
+each, the held-out relative L2 error against the noiseless truth (per impulse over all valid
+texels, averaged), the recovered-map correlations with the truth and the fit time:
+
+1. the best homogeneous dipole (one sigma_a, sigma_s' per channel and eta, through the same
+   hierarchical operator, no learned corrections);
+2. the physical prior alone (per-texel sigma_a, sigma_s' maps and eta, no learned corrections);
+3. the full model (maps + every learned log-space correction).
+
+Targets (issue 6): full <= 5 % held-out error and >= 3x below the homogeneous dipole, the prior
+between them, and the full fit under 5 minutes on 2 CPU cores.
+
+    .venv/bin/python scripts/bench_fit.py --data /tmp/marble      # simulates it when missing
+    .venv/bin/python scripts/bench_fit.py --data DIR --config FIT.toml --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+# The full model's settings for this benchmark (also the documented example FIT.toml).
+FULL = {}
+# The baselines: no learned corrections; the homogeneous one has one value per channel.
+PRIOR = {"model": {"residuals": False}}
+HOMOGENEOUS = {"model": {"residuals": False, "homogeneous": True}}
+
+
+def run_one(name, ds, cfg, progress):
+    import torch
+
+    from torchsss.fit import build_model, fit, load_impulses, make_split
+    from torchsss.fit_report import map_correlations, truth_maps
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    t0 = time.perf_counter()
+    model, build = build_model(ds.atlas, cfg, len(ds.wavelengths_nm))
+    build_s = time.perf_counter() - t0
+    data = load_impulses(ds, model.valid_index)
+    train, hold = make_split(data, cfg.holdout_fraction, cfg.seed)
+    res = fit(model, data, cfg, train=train, holdout=hold, build=build, progress=progress)
+    truth = truth_maps(ds)
+    ho = res.holdout_eval["rel_l2_truth"] or res.holdout_eval["rel_l2_observed"]
+    out = {
+        "name": name,
+        "holdout_rel_l2_truth": sum(ho) / len(ho),
+        "holdout_rel_l2_truth_max": max(ho),
+        "holdout_rel_l2_observed": sum(res.holdout_eval["rel_l2_observed"]) / len(ho),
+        "fit_seconds": res.seconds,
+        "build_seconds": build_s,
+        "steps": res.steps,
+        "eta": float(model.prior.eta().detach()),
+        "n_train": len(train),
+        "n_holdout": len(hold),
+    }
+    if truth is not None and not model.prior.homogeneous:
+        vis = data.mask.any(0)
+        out["maps_observed_texels"] = map_correlations(model, truth, vis)
+    return out, res, data
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default="/tmp/torchsss-bench-marble",
+                    help="impulse dataset folder (simulated with the defaults when missing)")
+    ap.add_argument("--config", help="FIT.toml for the full model (baselines override it)")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = config/default)")
+    ap.add_argument("--report", help="write the full model's report (PNG + JSON) here")
+    ap.add_argument("--only", choices=["homogeneous", "prior", "full"], action="append")
+    ap.add_argument("--progress", action="store_true")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+
+    from torchsss.dataset import ImpulseDataset
+    from torchsss.fit import _merge, load_config
+
+    root = Path(args.data)
+    if not (root / "manifest.json").is_file():
+        from torchsss.simulate import simulate_dataset
+
+        print(f"simulating the default veined-marble sphere into {root} ...", file=sys.stderr)
+        t0 = time.perf_counter()
+        simulate_dataset(root, progress=args.progress)
+        print(f"  done in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    ds = ImpulseDataset(root)
+    base = load_config(args.config)
+    if args.threads:
+        base.threads = args.threads
+    runs = {"homogeneous": HOMOGENEOUS, "prior": PRIOR, "full": FULL}
+    results = {}
+    for name, over in runs.items():
+        if args.only and name not in args.only:
+            continue
+        cfg = load_config(overrides=_merge(base.to_dict(), over))
+        results[name], res, data = run_one(name, ds, cfg, args.progress)
+        if name == "full" and args.report:
+            from torchsss.fit_report import write_report
+
+            write_report(res, data, args.report, dataset=ds)
+    summary = {"data": str(root), "impulses": len(ds), "texture_size": list(ds.texture_size),
+               "results": results}
+    if {"homogeneous", "full"} <= set(results):
+        h, f = results["homogeneous"], results["full"]
+        summary["targets"] = {
+            "full_le_5pct": f["holdout_rel_l2_truth"] <= 0.05,
+            "full_3x_below_homogeneous": 3 * f["holdout_rel_l2_truth"]
+            <= h["holdout_rel_l2_truth"],
+            "full_fit_under_5_min": f["fit_seconds"] + f["build_seconds"] < 300,
+        }
+        if "prior" in results:
+            p = results["prior"]["holdout_rel_l2_truth"]
+            summary["targets"]["prior_between"] = (f["holdout_rel_l2_truth"] <= p
+                                                   <= h["holdout_rel_l2_truth"])
+    if args.json:
+        json.dump(summary, sys.stdout, indent=2)
+        print()
+        return 0
+    print(f"data {root}: {len(ds)} impulses, texture {ds.texture_size[0]}x{ds.texture_size[1]}")
+    print(f"{'model':12s} {'held-out rel L2 (truth)':>24s} {'max':>7s} {'vs observed':>12s} "
+          f"{'eta':>6s} {'fit s':>7s}")
+    for name, r in results.items():
+        print(f"{name:12s} {r['holdout_rel_l2_truth']:24.4f} {r['holdout_rel_l2_truth_max']:7.3f} "
+              f"{r['holdout_rel_l2_observed']:12.4f} {r['eta']:6.3f} "
+              f"{r['fit_seconds'] + r['build_seconds']:7.1f}")
+    for name, r in results.items():
+        m = r.get("maps_observed_texels")
+        if m:
+            sa = ", ".join(f"{v:.3f}" for v in m["sigma_a"]["pearson_log"])
+            sp = ", ".join(f"{v:.3f}" for v in m["sigma_s_prime"]["pearson_log"])
+            print(f"{name:12s} map correlation r(log) with truth (observed texels): sigma_a "
+                  f"[{sa}], sigma_s' [{sp}]")
+    if "targets" in summary:
+        print("targets: " + ", ".join(f"{k}={'yes' if v else 'NO'}"
+                                      for k, v in summary["targets"].items()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
