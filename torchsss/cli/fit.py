@@ -53,7 +53,10 @@ def run(args: argparse.Namespace) -> int:
     res = fit_dataset(data, out, cfg, resume=args.resume, progress=not args.quiet,
                       report_dir=report)
     hold = res.holdout_eval
-    mean = (lambda xs: sum(xs) / len(xs) if xs else None)
+
+    def mean(xs):
+        return sum(xs) / len(xs) if xs else None
+
     summary = {
         "out": str(out),
         "split": str(split_path(out)),
@@ -71,6 +74,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         t = summary["holdout_rel_l2_truth"]
         extra = f", vs truth {t:.4f}" if t is not None else ""
+        ho = summary["holdout_rel_l2_observed"]
+        ho = "n/a" if ho is None else f"{ho:.4f}"
         print(f"wrote {out} ({res.steps} steps, {res.seconds:.1f} s); held-out relative L2 "
-              f"{summary['holdout_rel_l2_observed']:.4f} vs observed{extra}", file=sys.stdout)
+              f"{ho} vs observed{extra}", file=sys.stdout)
     return 0
