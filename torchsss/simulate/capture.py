@@ -115,6 +115,8 @@ def write_preview(path, tiles: list[np.ndarray], cols: int = 4) -> None:
     """A PNG grid of ``(H, W)`` tiles already in [0, 1] (1-texel gaps)."""
     from torchsss.io import write_png_preview
 
+    up = max(1, -(-192 // max(tiles[0].shape)))  # small atlases: nearest-neighbour upscale
+    tiles = [np.kron(t, np.ones((up, up))) for t in tiles]
     H, W = tiles[0].shape
     rows = -(-len(tiles) // cols)
     canvas = np.zeros((rows * (H + 1) - 1, cols * (W + 1) - 1))

@@ -417,12 +417,16 @@ def make_field(name: str, *, seed: int = 0, wavelengths_nm=DEFAULT_WAVELENGTHS_N
         mat_name = name.split(":", 1)[1]
         if mat_name not in materials.names():
             raise TorchSSSValueError(
-                f"{fn}(): name must be one of {preset_names()}; got {name!r}"
+                f"{fn}(): name must be one of {list(_PRESETS)} or homogeneous:<name> with a "
+                f"torchsss.materials name (torchsss simulate --material list); got {name!r}"
             )
         m = materials.get(mat_name)
         return HomogeneousField(name, eta=float(m.eta), wavelengths_nm=wl, seed=seed,
                                 medium=_table_medium(mat_name))
-    raise TorchSSSValueError(f"{fn}(): name must be one of {preset_names()}; got {name!r}")
+    raise TorchSSSValueError(
+        f"{fn}(): name must be one of {list(_PRESETS)} or homogeneous:<name> with a "
+        f"torchsss.materials name (torchsss simulate --material list); got {name!r}"
+    )
 
 
 __all__ = [
