@@ -111,6 +111,22 @@ class IndexAddGlobal(GlobalTerm):
         return torch.zeros_like(x).index_add(2, self.rows, contrib).view_as(E)
 
 
+class Derived(torch.nn.Module):
+    """Weights derived from parameters inside forward (as the transfer model's prior does);
+    large enough (2 x 96 x 96) that the exporter's own constant folding (8192-element limit)
+    leaves them in the graph."""
+
+    def __init__(self, n=96):
+        super().__init__()
+        self.log_w = torch.nn.Parameter(torch.randn(C, n, n))
+        self.texture_size, self.channels, self.n = (n, n), C, n
+
+    def forward(self, E):
+        w = torch.sqrt(self.log_w.exp() + 1.0) * torch.softmax(self.log_w.flatten(1), 1).view(
+            C, self.n, self.n)
+        return E * w
+
+
 class Branchy(torch.nn.Module):
     """Forward branches on the data: a tracer bakes one branch in."""
 
@@ -288,6 +304,19 @@ class TestExportOnnx:
         with pytest.raises(ExportError, match=r"mesh must name an existing file"):
             export_onnx(combined, tmp_path / "x.onnx", mesh=tmp_path / "none.ply")
         assert list(tmp_path.iterdir()) == []
+
+
+class TestFoldConstants:
+    def test_parameter_subgraph_is_folded(self, tmp_path):
+        import onnx
+
+        res = export_onnx(Derived(), tmp_path / "d.onnx")
+        ops = {n.op_type for n in onnx.load(str(res.onnx_path)).graph.node}
+        assert res.sidecar["folded_nodes"] > 0
+        assert not ops & {"Exp", "Sqrt", "Softmax"}, ops
+        res2 = export_onnx(Derived(), tmp_path / "n.onnx", fold=False)
+        ops2 = {n.op_type for n in onnx.load(str(res2.onnx_path)).graph.node}
+        assert "Exp" in ops2 and res2.sidecar["folded_nodes"] == 0
 
 
 class TestSidecar:

@@ -486,9 +486,9 @@ def fold_constants(model_proto):
 
 def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor | None = None,
                 texture_size=None, channels: int | None = None, wavelengths_nm=None,
-                mesh=None, mask=None, eta: float | None = None, opset: int = DEFAULT_OPSET,
-                tol: float = DEFAULT_TOL,
-                n_random: int = 3, n_impulses: int = 8, seed: int = 0,
+                mesh=None, atlas=None, mask=None, eta: float | None = None,
+                opset: int = DEFAULT_OPSET, tol: float = DEFAULT_TOL, n_random: int = 3,
+                n_impulses: int = 8, seed: int = 0,
                 exporter: str = "dynamo", fold: bool = True, metadata: dict | None = None,
                 threads: int | None = None) -> ExportResult:
     """Export a transfer model to ``NAME.onnx`` + ``NAME.json``, verified in onnxruntime.
@@ -506,6 +506,7 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
         wavelengths_nm: one wavelength per channel (default: the model's ``wavelengths_nm``).
         mesh: path of the mesh (with UVs) the texel grid belongs to; its SHA-256 goes in the
             sidecar so a renderer can check it has the right mesh.
+        atlas: path of the ``atlas.npz`` of the texel grid (name and SHA-256 recorded).
         mask: ``(H, W)`` bool valid texels for the parity inputs (default: the model's ``mask``
             or ``valid_index``).
         eta: the object's index of refraction, recorded for the renderer's Fresnel terms
@@ -566,6 +567,12 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
         if not Path(mesh).is_file():
             raise ExportError(f"{fn}(): mesh must name an existing file; got {str(mesh)!r}")
         mesh_sha = sha256_file(mesh)
+
+    atlas_sha = None
+    if atlas is not None:
+        if not Path(atlas).is_file():
+            raise ExportError(f"{fn}(): atlas must name an existing file; got {str(atlas)!r}")
+        atlas_sha = sha256_file(atlas)
 
     m = copy.deepcopy(model).float().eval()
     # a batch of 2: with a batch-1 example torch.export may specialize the batch axis to 1
@@ -636,6 +643,8 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
             "texel_convention": "texel (i, j) centre at u = (j + 0.5) / W, v = 1 - (i + 0.5) / H",
             "mesh_file": Path(mesh).name if mesh is not None else None,
             "mesh_sha256": mesh_sha,
+            "atlas_file": Path(atlas).name if atlas is not None else None,
+            "atlas_sha256": atlas_sha,
             "torchsss_version": __version__,
             "torch_version": torch.__version__,
             "onnxruntime_version": onnxruntime.__version__,

@@ -641,6 +641,8 @@ class OnnxTransfer:
         from torchsss.export import ort_session, read_sidecar
 
         self.meta, self.path = read_sidecar(path)
+        af = self.meta.get("atlas_file")
+        self.atlas_path = self.path.parent / af if af else None
         self.session = ort_session(self.path, threads)
         self.texture_size = tuple(self.meta["texture_size"])
         self.channels = int(self.meta["channels"])

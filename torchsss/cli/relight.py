@@ -45,7 +45,10 @@ def run(args) -> int:
             raise CLIError(f"--mesh {args.mesh!r} is not the mesh this model was fitted on "
                            f"(sha256 {got[:12]}... != {meta['mesh_sha256'][:12]}... in the "
                            f"sidecar); pass --allow-other-mesh to use it anyway")
-    atlas = R.load_atlas_for_mesh(args.mesh, args.atlas, meta["texture_size"])
+    atlas_path = args.atlas
+    if atlas_path is None and model.atlas_path is not None and model.atlas_path.is_file():
+        atlas_path = model.atlas_path
+    atlas = R.load_atlas_for_mesh(args.mesh, atlas_path, meta["texture_size"])
     H, W = atlas.mask.shape
     if (H, W) != tuple(meta["texture_size"]):
         raise CLIError(f"the model expects input E of shape (batch, {meta['channels']}, "
@@ -100,7 +103,8 @@ def register(sub) -> None:
     p.add_argument("model", help="exported model NAME.onnx (its sidecar NAME.json next to it)")
     p.add_argument("--mesh", required=True, help="the mesh with UVs the model was fitted on "
                    "(atlas.npz next to it is used when present)")
-    p.add_argument("--atlas", help="atlas.npz of the texel grid (default: next to the mesh)")
+    p.add_argument("--atlas", help="atlas.npz of the texel grid (default: the sidecar's "
+                   "atlas_file next to the model, else atlas.npz next to the mesh)")
     p.add_argument("--light", choices=["point", "spot", "laser", "pattern"], default="point",
                    help="light type (default point)")
     p.add_argument("--pos", type=float, nargs=3, metavar=("X", "Y", "Z"),
