@@ -114,6 +114,23 @@ class TestRoundTrip:
         assert eb["relative_error"][0] < 1e-6
 
 
+    def test_response_numpy_and_errors(self, small):
+        sim = ground_truth(small[0])
+        H, W = sim.H, sim.W
+        E = np.zeros((3, H, W), np.float32)
+        r, c = np.argwhere(sim.atlas.mask)[10]
+        E[1, r, c] = 2e-3
+        out = sim.response(E)
+        assert isinstance(out, np.ndarray) and out.dtype == np.float32 and out.shape == E.shape
+        assert out[1].max() > 0 and out[0].max() == 0
+        with pytest.raises(ValueError, match=r"response\(\): E must have shape \(B, 3, "):
+            sim.response(np.zeros((2, H, W)))
+        with pytest.raises(ValueError, match="hit_texel must lie on valid atlas texels"):
+            sim.impulse_responses(0, [[0, 0]], 1e-3)
+        with pytest.raises(ValueError, match=r"channel must be an int in \[0, 2\]"):
+            sim.impulse_responses(3, [[r, c]], 1e-3)
+
+
 class TestResume:
     def test_resume_after_kill(self, small, tmp_path):
         root = _copy(small, tmp_path)
