@@ -38,11 +38,12 @@ def plot_profile(path, result, title=None) -> None:
     lo_b = np.repeat(np.where(ok, np.maximum(rd - 2 * se, rd * 1e-3), np.nan), 2)
     hi_b = np.repeat(np.where(ok, rd + 2 * se, np.nan), 2)
     ax.fill_between(xs, lo_b, hi_b, color="k", alpha=0.25, lw=0, label="MC +- 2 stderr")
-    ax.stairs(np.where(ok, rd, np.nan), e, color="k", lw=1.2, label=f"MC ({result.photons:.3g} "
-              f"photons)")
+    ax.stairs(np.where(ok, rd, np.nan), e, baseline=None, color="k", lw=1.2,
+              label=f"MC ({result.photons:.3g} photons)")
     for model, color in (("dipole", "tab:red"), ("better-dipole", "tab:blue")):
         m = dipole_rd_annulus(lo, hi, result.sigma_a, sp, result.eta, model=model).numpy()
-        ax.stairs(m, e, color=color, lw=1.0, label=f"{model} (annulus average)")
+        ax.stairs(m, e, baseline=None, color=color, lw=1.0,
+                  label=f"{model} (annulus average)")
     ax.set_yscale("log")
     ax.set_xlabel("r [mm]")
     ax.set_ylabel("R_d(r) [mm$^{-2}$ per photon entering]")
