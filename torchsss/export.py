@@ -669,6 +669,9 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
         validate_sidecar(sidecar)
         js = out.with_suffix(".json")
         write_json(tmpdir / js.name, sidecar)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmpdir / js.name, 0o666 & ~umask)  # mkstemp makes 0600; a sidecar is public
         # the .onnx first, then its sidecar: a sidecar never names a model that is not there
         os.replace(tmp_onnx, out)
         os.replace(tmpdir / js.name, js)
