@@ -240,3 +240,35 @@ class TestSolver:
             VoxelGrid(np.zeros(3), 0.0, np.ones((2, 2, 2), bool))
         with pytest.raises(TorchSSSValueError, match=r"VoxelGrid\(\): inside must be"):
             VoxelGrid(np.zeros(3), 1.0, np.zeros((2, 2, 2), bool))
+
+
+class TestSurfaceAgainstExact:
+    def test_box_mesh_texels(self):
+        # the whole path (mesh -> voxels, atlas texels -> sources one mfp deep -> texel readout)
+        # on the top face of a box mesh, against the exact Robin solution
+        import trimesh
+
+        from torchsss.atlas import build_atlas
+        from torchsss.simulate import HomogeneousField, Medium, SurfaceSimulator
+
+        m = trimesh.creation.box(extents=BOX)
+        g = VoxelGrid.from_mesh(m, 0.5)
+        assert g.num_voxels == 24 * 24 * 12
+        atlas = build_atlas(m, 2.0)
+        med = Medium.rgb("test", (SA,) * 3, (SS,) * 3)
+        f = HomogeneousField("test", eta=ETA, wavelengths_nm=(600.0,), medium=med)
+        sim = SurfaceSimulator(g, f, atlas)
+        pos, nrm = atlas.position, atlas.normal
+        top = atlas.mask & (nrm[..., 2] > 0.99)
+        d = np.linalg.norm(pos[..., :2], axis=-1) + np.where(top, 0.0, np.inf)
+        hit = np.unravel_index(int(np.argmin(d)), d.shape)
+        R = sim.impulse_responses(0, [hit], 1.0)[0]
+        r = np.linalg.norm(pos[..., :2] - pos[hit][:2], axis=-1)
+        ring = top & (r >= 2.0) & (r < 5.0)
+        exact = robin_halfspace_exitance(r[ring], SA, SS, sim.solver(0).A)
+        assert _rel_l2(R[ring], exact) < 0.05
+        # all power that leaves through the texels: close to the voxel surface's exitant power
+        q = sim.sources(0)[:, sim.texel_index([hit])]
+        eb = sim.solver(0).energy_balance(q, sim.solver(0).solve(q))
+        assert float((R * atlas.area_mm2).sum()) == pytest.approx(float(eb["exitant"][0]),
+                                                                   rel=0.1)

@@ -103,8 +103,10 @@ class VoxelGrid:
                 f"with {len(mesh.faces)} faces that is not"
             )
         lo, hi = np.asarray(mesh.bounds[0], np.float64), np.asarray(mesh.bounds[1], np.float64)
-        n = np.ceil((hi - lo) / pitch).astype(np.int64) + 3
-        origin = (lo + hi) / 2 - (n - 1) * pitch / 2
+        # voxel faces on the bounding box's low faces (a box mesh's faces are voxel faces, and
+        # no voxel centre lies on them); one empty layer around
+        n = np.ceil((hi - lo) / pitch - 1e-9).astype(np.int64) + 2
+        origin = lo - pitch / 2
         ii = np.stack(np.meshgrid(*[np.arange(k) for k in n], indexing="ij"), -1).reshape(-1, 3)
         pts = origin + ii * pitch
         inside = np.zeros(len(pts), dtype=bool)
