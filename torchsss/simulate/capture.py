@@ -232,6 +232,10 @@ def simulate_dataset(out_dir, *, object: str = "sphere", material: str = "marble
     sim = SurfaceSimulator(grid, field, atlas, fresnel_method=fresnel_method)
     H, W = sim.H, sim.W
     visible = visible_texels(atlas, mesh, views)
+    # a texel the voxel surface cannot reach (no boundary face near it) has no truth: unseen
+    unread = np.zeros(H * W, bool)
+    unread[sim.valid[sim.readout.getnnz(axis=1) == 0]] = True
+    visible &= ~unread.reshape(H, W)
     if not visible.any():
         raise TorchSSSValueError(f"{fn}(): the views must see some texel of the object; got none")
     vis_path = root / "truth" / "visibility.exr"
