@@ -6,7 +6,30 @@ import contextlib
 import json
 import os
 import tempfile
+import threading
 from pathlib import Path
+
+_UMASK_LOCK = threading.Lock()
+
+
+def current_umask() -> int:
+    """The process umask, read without changing it where the OS allows.
+
+    Linux reports it in ``/proc/self/status`` (``Umask:`` line, kernel >= 4.7); elsewhere it is
+    read by setting and restoring it (``os.umask`` has no read-only form) under a lock, so two
+    writers in this process never see each other's temporary value.
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    with _UMASK_LOCK:
+        old = os.umask(0o077)
+        os.umask(old)
+    return old
 
 
 @contextlib.contextmanager
@@ -14,7 +37,9 @@ def atomic_write(path, mode: str = "wb", suffix: str | None = None):
     """Open a temporary file next to ``path``; on success fsync and rename it over ``path``.
 
     On any exception the temporary file is removed and ``path`` is untouched. ``suffix`` keeps the
-    temporary file's extension (some writers choose their format from it).
+    temporary file's extension (some writers choose their format from it). The file gets the
+    permissions an ordinary ``open(path, "w")`` would give it (``0o666 & ~umask``), not
+    ``mkstemp``'s private ``0o600``.
 
     Yields:
         the temporary path (``str``) when ``mode`` is ``None`` (for libraries that write by name),
@@ -33,6 +58,7 @@ def atomic_write(path, mode: str = "wb", suffix: str | None = None):
                 yield f
                 f.flush()
                 os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~current_umask())
         os.replace(tmp, path)
         tmp = None
     finally:
