@@ -6,7 +6,8 @@ interior voxels (target: under 2 minutes and 4 GiB on 2 cores).
 
 Prints a JSON summary: wall time, the split into geometry / factorization / solves, the peak
 resident memory of this process and of its worker processes, the voxel count and the machine's
-load average (the numbers mean little on a machine that others are loading).
+load average and the CPU seconds used (wall seconds mean little on a machine that others are
+loading; CPU seconds / workers is what an idle machine's wall time would be, roughly).
 """
 
 from __future__ import annotations
@@ -43,13 +44,16 @@ def main(argv=None) -> int:
                              material=a.material, workers=a.workers,
                              progress=sys.stderr.isatty())
     wall = time.perf_counter() - t0
-    self_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    child_gib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    self_gib, child_gib = me.ru_maxrss / 2**20, kids.ru_maxrss / 2**20
+    # CPU seconds do not depend on how loaded the machine is (wall seconds do)
+    cpu_s = me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
     res = {
         "object": a.object, "size_mm": a.size_mm, "voxel_mm": a.voxel_mm,
         "voxels": s["voxels"], "texture_size": s["texture_size"],
         "valid_texels": s["valid_texels"], "impulses": s["impulses"], "workers": a.workers,
-        "wall_s": round(wall, 1), "timings": s["timings"],
+        "wall_s": round(wall, 1), "cpu_s": round(cpu_s, 1), "timings": s["timings"],
         "per_impulse_s": round(s["timings"]["solve_s"] / max(s["impulses"], 1), 4),
         "peak_rss_gib": round(self_gib, 2), "peak_rss_worker_gib": round(child_gib, 2),
         "loadavg_start": load0, "loadavg_end": os.getloadavg(), "cpus": os.cpu_count(),
