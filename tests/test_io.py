@@ -71,11 +71,24 @@ class TestRoundTrip:
                "note": "hello", "gain": 2.0}
         OpenEXR.File(hdr, {"R": r, "G": g}).write(str(tmp_path / "p.exr"))
         im = read_exr(tmp_path / "p.exr")
-        assert im.channels == ["G", "R"]  # the file's sorted order
-        assert np.array_equal(im.data[1].numpy(), r)
+        assert im.channels == ["R", "G"]  # R, G, B first, not the file's sorted G, R
+        assert np.array_equal(im.data[0].numpy(), r)
         assert im.attrs["note"] == "hello" and im.attrs["gain"] == 2.0
         sub = read_exr(tmp_path / "p.exr", channels=["R"])
         assert sub.channels == ["R"] and np.array_equal(sub.data[0].numpy(), r)
+
+    def test_rgb_order_without_meta(self, tmp_path):
+        rng = np.random.default_rng(2)
+        names = ["B", "G", "R", "A", "Z", "mask", "diffuse.B", "diffuse.R", "diffuse.G", "Y"]
+        planes = {n: rng.random((4, 5), dtype=np.float32) for n in names}
+        hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+        OpenEXR.File(hdr, dict(planes)).write(str(tmp_path / "rgb.exr"))  # it replaces values
+        im = read_exr(tmp_path / "rgb.exr")
+        assert im.channels == ["R", "G", "B", "A", "Y", "Z", "mask", "diffuse.R", "diffuse.G",
+                               "diffuse.B"]
+        for i, n in enumerate(im.channels):
+            assert np.array_equal(im.data[i].numpy(), planes[n])
+        assert exr_info(tmp_path / "rgb.exr")["channels"] == im.channels
 
     def test_channel_subset_in_requested_order(self, tmp_path):
         d = _img()
@@ -124,6 +137,43 @@ class TestReadErrors:
             read_exr(p)
         out, err = capfd.readouterr()
         assert "Exception" not in out + err  # the library's chatter went into the message
+
+    def test_output_captured_only_when_needed(self, tmp_path, monkeypatch):
+        import torchsss.io as tio
+
+        calls = []
+        real = tio._capture_c_output
+
+        def spy():
+            calls.append(1)
+            return real()
+
+        monkeypatch.setattr(tio, "_capture_c_output", spy)
+        for comp in ("none", "zip", "piz"):
+            write_exr(tmp_path / f"{comp}.exr", _img(2, 40, 9), ["a", "b"], compression=comp)
+            read_exr(tmp_path / f"{comp}.exr")
+            exr_info(tmp_path / f"{comp}.exr")
+        assert calls == []  # good files: fds 1 and 2 never redirected
+        p = tmp_path / "zip.exr"
+        b = p.read_bytes()
+        p.write_bytes(b[: len(b) - 10])
+        with pytest.raises(ExrError, match=r"is truncated or corrupt: .*chunk \d+ of \d+"):
+            read_exr(p)
+        (tmp_path / "junk.exr").write_bytes(b"junk")
+        with pytest.raises(ExrError, match="is not a readable OpenEXR file"):
+            read_exr(tmp_path / "junk.exr")
+        assert calls == [1]  # only for the file whose layout could not be checked
+
+    def test_every_truncation_is_an_error(self, tmp_path, capfd):
+        p = tmp_path / "t.exr"
+        write_exr(p, _img(2, 33, 20), ["R", "G"], half=["G"])
+        b = p.read_bytes()
+        for cut in range(0, len(b), max(1, len(b) // 40)):
+            p.write_bytes(b[:cut])
+            with pytest.raises(ExrError, match=r"is (truncated or corrupt|not a readable)"):
+                read_exr(p)
+        out, err = capfd.readouterr()
+        assert out + err == ""
 
     def test_corrupt_chunk_caught_by_checksum(self, tmp_path):
         p = tmp_path / "c.exr"
@@ -185,8 +235,38 @@ class TestWriteErrors:
 
     def test_half_overflow(self, tmp_path):
         d = torch.full((1, 2, 2), 1e5)
-        with pytest.raises(ExrError, match=r"half channels must lie within \+-65504"):
+        d[0, 0, 0] = 1.0
+        msg = (r"channels must lie within the range of their stored type for '.*h.exr' \(finite "
+               r"values would overflow to inf\); got channel 'Y': 3 values beyond \+-65504 "
+               r"\(half\)")
+        with pytest.raises(ExrError, match=msg):
             write_exr(tmp_path / "h.exr", d, ["Y"], half=True)
+        # allow_nonfinite passes NaN/inf that are in the data, never makes new ones
+        with pytest.raises(ExrError, match=msg):
+            write_exr(tmp_path / "h.exr", d, ["Y"], half=True, allow_nonfinite=True)
+        assert not (tmp_path / "h.exr").exists()
+        # just below the overflow threshold rounds to the largest half: fine
+        write_exr(tmp_path / "h.exr", torch.full((1, 2, 2), 65510.0), ["Y"], half=True)
+        assert read_exr(tmp_path / "h.exr").data.max().item() == 65504.0
+
+    def test_float32_overflow_from_float64(self, tmp_path):
+        d = np.zeros((2, 3, 3))
+        d[1, 0, :2] = 1e300
+        d[1, 1, 1] = -1e300
+        msg = (r"got channel 'b': 3 values beyond \+-3\.40282e\+38 \(float32\)")
+        with pytest.raises(ExrError, match=msg):
+            write_exr(tmp_path / "f.exr", d, ["a", "b"])
+        with pytest.raises(ExrError, match=msg):
+            write_exr(tmp_path / "f.exr", d, ["a", "b"], allow_nonfinite=True)
+        assert not (tmp_path / "f.exr").exists()
+
+    def test_nonfinite_passed_when_allowed(self, tmp_path):
+        d = np.zeros((1, 2, 2))
+        d[0, 0, 0] = np.inf
+        d[0, 1, 1] = np.nan
+        write_exr(tmp_path / "n.exr", d, ["Y"], half=True, allow_nonfinite=True)
+        im = read_exr(tmp_path / "n.exr", allow_nonfinite=True)
+        assert np.isinf(im.data[0, 0, 0].item()) and np.isnan(im.data[0, 1, 1].item())
 
     @pytest.mark.parametrize(
         ("data", "channels", "kw", "msg"),

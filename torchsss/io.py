@@ -18,8 +18,10 @@ import contextlib
 import io
 import json
 import os
+import struct
 import sys
 import tempfile
+import threading
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -100,15 +102,24 @@ def _c_fflush() -> None:
         pass
 
 
+_CAPTURE_LOCK = threading.Lock()
+
+
 @contextlib.contextmanager
 def _capture_c_output():
     """Capture what the OpenEXR library prints on file descriptors 1 and 2 (for some truncations
     it never raises, it only prints), so the message goes into the error we raise instead of
-    mixing into the caller's output (``exr-info --json`` must stay parseable)."""
+    mixing into the caller's output (``exr-info --json`` must stay parseable).
+
+    This redirects fds 1 and 2 for the whole process (other threads' output lands in the
+    capture meanwhile), so :func:`_open` uses it only for files :func:`_scan_chunks` cannot
+    vouch for (not a single-part scanline EXR, or an unreadable header); a file whose chunk
+    table and chunk leaders are consistent is read without it. A lock keeps two captures from
+    restoring each other's descriptors."""
     captured: list[str] = []
     saved: dict[int, int] = {}
     py_out = io.StringIO()
-    with tempfile.TemporaryFile(mode="w+b") as tmp:
+    with _CAPTURE_LOCK, tempfile.TemporaryFile(mode="w+b") as tmp:
         try:
             sys.stdout.flush()
             sys.stderr.flush()
@@ -129,6 +140,90 @@ def _capture_c_output():
             tmp.seek(0)
             captured.append(tmp.read().decode("utf-8", "replace").strip())
             captured.append(py_out.getvalue().strip())
+
+
+# Scanlines per chunk for each EXR compression code (OpenEXR file layout).
+_LINES_PER_CHUNK = {0: 1, 1: 1, 2: 1, 3: 16, 4: 32, 5: 16, 6: 32, 7: 32, 8: 32, 9: 256}
+
+
+def _scan_chunks(path: Path) -> str | None:
+    """Check a single-part scanline EXR's chunk offset table and chunk leaders against the file
+    size, without the OpenEXR library (which prints, rather than raises, for a bad leader).
+
+    Returns ``None`` when the layout is consistent (the file can be read without capturing the
+    library's output), ``"unknown"`` when this check does not apply (not an EXR, tiled, deep or
+    multi-part, an unknown compression, an unreadable header), else a description of the
+    truncation or corruption found.
+    """
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+            if len(head) < 8 or head[:4] != b"\x76\x2f\x31\x01":
+                return "unknown"
+            flags = struct.unpack("<i", head[4:])[0]
+            if flags & (0x200 | 0x800 | 0x1000):  # tiled, deep, multi-part
+                return "unknown"
+            attrs: dict[str, bytes] = {}
+            while True:
+                name = _read_cstr(fh)
+                if name is None:
+                    return "unknown"
+                if name == b"":
+                    break
+                typ = _read_cstr(fh)
+                n = fh.read(4)
+                if typ is None or len(n) < 4:
+                    return "unknown"
+                (nbytes,) = struct.unpack("<i", n)
+                if nbytes < 0 or nbytes > size:
+                    return "unknown"
+                val = fh.read(nbytes)
+                if len(val) < nbytes:
+                    return "unknown"
+                attrs[name.decode("latin-1")] = val
+            if "dataWindow" not in attrs or "compression" not in attrs:
+                return "unknown"
+            _, ymin, _, ymax = struct.unpack("<4i", attrs["dataWindow"][:16])
+            lpc = _LINES_PER_CHUNK.get(attrs["compression"][0])
+            if lpc is None or ymax < ymin:
+                return "unknown"
+            n_chunks = -(-(ymax - ymin + 1) // lpc)
+            if "chunkCount" in attrs:
+                n_chunks = struct.unpack("<i", attrs["chunkCount"][:4])[0]
+            table = fh.read(8 * n_chunks)
+            if len(table) < 8 * n_chunks:
+                return (f"the file ends inside its chunk offset table ({size} bytes; "
+                        f"{n_chunks} chunks expected)")
+            start = fh.tell()
+            offsets = struct.unpack(f"<{n_chunks}Q", table)
+            for k, off in enumerate(offsets):
+                if off < start or off + 8 > size:
+                    return (f"chunk {k} of {n_chunks} starts at byte {off}, outside the file "
+                            f"({size} bytes)")
+                fh.seek(off)
+                y, packed = struct.unpack("<2i", fh.read(8))
+                if y < ymin or y > ymax or (y - ymin) % lpc or packed < 0:
+                    return f"chunk {k} of {n_chunks} (byte {off}) has a corrupt leader"
+                if off + 8 + packed > size:
+                    return (f"chunk {k} of {n_chunks} (scanline {y}) needs bytes up to "
+                            f"{off + 8 + packed}; the file has {size}")
+    except (OSError, struct.error, IndexError):
+        return "unknown"
+    return None
+
+
+def _read_cstr(fh, limit: int = 256) -> bytes | None:
+    """A NUL-terminated string of at most ``limit`` bytes, or None at EOF / too long."""
+    out = bytearray()
+    while len(out) <= limit:
+        c = fh.read(1)
+        if not c:
+            return None
+        if c == b"\x00":
+            return bytes(out)
+        out += c
+    return None
 
 
 def _to_numpy(data, fn: str) -> np.ndarray:
@@ -205,9 +300,11 @@ def write_exr(path, data, channels, attrs: dict | None = None, half=False, *,
             str/int/float/bool and 2- or 3-vectors are also stored as native EXR attributes
             (float as 32-bit, 3-vector as v3f); every value is stored exactly in ``torchsss_meta``.
         half: ``True`` stores every channel as 16-bit half, a list of names stores those as half;
-            float32 otherwise. Values beyond the half range (|x| > 65504) are an error.
+            float32 otherwise.
         compression: one of ``none, zip, zips, piz, rle, pxr24``.
-        allow_nonfinite: write NaN/inf pixels instead of raising.
+        allow_nonfinite: write NaN/inf pixels of ``data`` instead of raising. Finite values that
+            the cast to the stored type would turn into inf (beyond +-65504 in half, +-3.4e38
+            in float32) are an error either way: that is data loss, not data.
 
     Raises:
         ExrError: bad arguments or non-finite pixels; the destination is left untouched.
@@ -245,21 +342,31 @@ def write_exr(path, data, channels, attrs: dict | None = None, half=False, *,
         if unknown:
             raise ExrError(f"{fn}(): half must be a bool or a subset of channels; got {unknown}")
 
+    # Checks run on the planes as stored (after the cast), so nothing the cast turns into inf
+    # (|x| > 65504 in half, > 3.4e38 in float32) is written unnoticed.
+    planes: dict[str, np.ndarray] = {}
+    overflow = []
+    for i, name in enumerate(channels):
+        src = arr[i]
+        typ = np.float16 if name in half_set else np.float32
+        with np.errstate(over="ignore", invalid="ignore"):
+            p = np.ascontiguousarray(src.astype(typ))  # non-contiguous planes are garbled
+        planes[name] = p
+        n_over = int((np.isinf(p) & np.isfinite(src)).sum())
+        if n_over:
+            kind = "half" if typ is np.float16 else "float32"
+            overflow.append(f"channel {name!r}: {n_over} values beyond +-"
+                            f"{float(np.finfo(typ).max):g} ({kind})")
+    if overflow:
+        raise ExrError(
+            f"{fn}(): channels must lie within the range of their stored type for "
+            f"{str(path)!r} (finite values would overflow to inf); got {'; '.join(overflow)}"
+        )
     if not allow_nonfinite:
-        report = _nonfinite_report({c: arr[i].astype(np.float64) for i, c in enumerate(channels)})
+        report = _nonfinite_report(planes)
         if report:
             raise ExrError(f"{fn}(): data must be finite for {str(path)!r}; got {report}")
-        over = [c for c in half_set if np.abs(arr[channels.index(c)]).max() > HALF_MAX]
-        if over:
-            raise ExrError(
-                f"{fn}(): half channels must lie within +-{HALF_MAX:g} for {str(path)!r}; "
-                f"got larger values in {sorted(over)}"
-            )
 
-    planes: dict[str, np.ndarray] = {}
-    for i, name in enumerate(channels):
-        p = arr[i].astype(np.float16 if name in half_set else np.float32)
-        planes[name] = np.ascontiguousarray(p)  # non-contiguous planes are silently garbled
     user = {} if attrs is None else dict(attrs)
     header = {
         "compression": getattr(OpenEXR, _COMPRESSION[compression]),
@@ -315,7 +422,13 @@ def _open(path, fn: str):
         raise ExrError(f"{fn}(): path must name an existing file; got {str(path)!r} (not found)")
     if p.is_dir():
         raise ExrError(f"{fn}(): path must name a file; got directory {str(path)!r}")
-    with _capture_c_output() as msg:
+    problem = _scan_chunks(p)
+    if problem not in (None, "unknown"):
+        raise ExrError(f"{fn}(): {str(path)!r} is truncated or corrupt: its pixel data could not "
+                       f"be read: {problem}")
+    msg: list[str] = []
+    # Capture the library's printing only where the scan could not vouch for the file.
+    with _capture_c_output() if problem == "unknown" else contextlib.nullcontext(msg) as msg:
         try:
             f = OpenEXR.File(str(p), separate_channels=True)
         except (RuntimeError, ValueError) as exc:
@@ -346,6 +459,20 @@ def _meta(header: dict):
     return meta if isinstance(meta, dict) and meta.get("format") == META_FORMAT else None
 
 
+_RGBA_RANK = {"R": 0, "G": 1, "B": 2, "A": 3}
+
+
+def _default_order(names) -> list[str]:
+    """Channel order for a file without ``torchsss_meta``: OpenEXR stores names sorted (so an
+    RGB file lists B, G, R); put R, G, B, A first in that order, then the others
+    alphabetically, layer by layer (``diffuse.R, diffuse.G, ...`` the same way)."""
+    def key(name: str):
+        layer, _, base = name.rpartition(".")
+        return (layer, _RGBA_RANK.get(base, len(_RGBA_RANK)), name)
+
+    return sorted(names, key=key)
+
+
 def read_exr(path, channels=None, *, allow_nonfinite: bool = False,
              verify: bool = True) -> ExrImage:
     """Read an EXR file into a ``(C, H, W)`` float32 tensor.
@@ -353,7 +480,8 @@ def read_exr(path, channels=None, *, allow_nonfinite: bool = False,
     Args:
         path: the file.
         channels: names to read, in the order wanted; ``None`` reads all (in the order they were
-            written when the file came from :func:`write_exr`, else the file's sorted order).
+            written when the file came from :func:`write_exr`, else R, G, B, A first, then the
+            others alphabetically, per layer).
         allow_nonfinite: return NaN/inf pixels instead of raising.
         verify: check the per-channel CRC-32 stored by :func:`write_exr` (when present).
 
@@ -364,7 +492,11 @@ def read_exr(path, channels=None, *, allow_nonfinite: bool = False,
         ExrError: missing file, not an EXR, truncated/corrupt data, checksum mismatch, a missing
             channel, or non-finite pixels (with their count per channel).
     """
-    fn = "read_exr"
+    return _read(path, channels, allow_nonfinite, verify)[0]
+
+
+def _read(path, channels, allow_nonfinite: bool, verify: bool, fn: str = "read_exr"):
+    """:func:`read_exr` returning ``(ExrImage, header)`` (the file opened once)."""
     f = _open(path, fn)
     header = f.header()
     try:
@@ -374,9 +506,8 @@ def read_exr(path, channels=None, *, allow_nonfinite: bool = False,
     meta = _meta(header)
     available = list(stored)
     if channels is None:
-        order = meta["channels"] if meta and set(meta["channels"]) == set(available) else sorted(
-            available
-        )
+        order = meta["channels"] if meta and set(meta["channels"]) == set(available) else (
+            _default_order(available))
     else:
         order = [channels] if isinstance(channels, str) else list(channels)
         missing = [c for c in order if c not in stored]
@@ -420,15 +551,13 @@ def read_exr(path, channels=None, *, allow_nonfinite: bool = False,
     data = np.stack([p.astype(np.float32) for p in planes.values()]) if planes else np.zeros(
         (0, 0, 0), np.float32
     )
-    return ExrImage(torch.from_numpy(data), order, attrs, types, str(path))
+    return ExrImage(torch.from_numpy(data), order, attrs, types, str(path)), header
 
 
 def exr_info(path) -> dict:
     """Channels, size, attributes and per-channel value ranges of an EXR file (never raises for
     NaN/inf; it counts them)."""
-    f = _open(path, "exr_info")
-    header = f.header()
-    img = read_exr(path, allow_nonfinite=True)
+    img, header = _read(path, None, True, True, fn="exr_info")
     meta = _meta(header)
     stats = {}
     for i, c in enumerate(img.channels):
