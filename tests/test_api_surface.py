@@ -11,7 +11,8 @@ PUBLIC = {
                         "total_diffuse_reflectance", "alpha_prime_from_reflectance",
                         "coefficients_from_albedo", "dipole_rd_annulus"],
     "torchsss.materials": ["get", "names", "Material"],
-    "torchsss.bssrdf": ["DiffuseBSSRDF", "single_scattering_brdf", "JensenBSSRDF"],
+    "torchsss.bssrdf": ["diffuse_bssrdf", "DiffuseBSSRDF", "single_scattering_brdf",
+                        "henyey_greenstein", "JensenBSSRDF"],
 }
 
 

@@ -48,6 +48,30 @@ class TestDiffuseBSSRDF:
         integral = 2 * (optics.fresnel_transmittance(mu, 1.3) * mu * w).sum()
         assert integral.item() == pytest.approx(0.9389, abs=1e-4)
 
+    def test_gradcheck_all_inputs_and_parameters(self):
+        n = torch.nn.functional.normalize(torch.tensor([[0.1, 0.0, 1.0]], dtype=F64), dim=-1)
+        wi = torch.nn.functional.normalize(torch.tensor([[0.3, 0.1, 0.9]], dtype=F64), dim=-1)
+        wo = torch.nn.functional.normalize(torch.tensor([[-0.2, 0.4, 0.8]], dtype=F64), dim=-1)
+        xi = torch.tensor([[0.5, 0.2, 0.0]], dtype=F64)
+        xo = torch.tensor([[-0.3, 0.1, 0.0]], dtype=F64)
+        sa = torch.tensor([0.02, 0.1], dtype=F64)
+        sp = torch.tensor([1.5, 0.8], dtype=F64)
+        eta = torch.tensor(1.3, dtype=F64)
+        args = [t.clone().requires_grad_() for t in (xi, n, wi, xo, n, wo, sa, sp, eta)]
+        for model in ("dipole", "better-dipole"):
+            assert torch.autograd.gradcheck(
+                lambda *a, m=model: bssrdf.diffuse_bssrdf(*a, model=m), args)
+        # the module, through its own parameters
+        m = bssrdf.DiffuseBSSRDF.from_parameters(sa, sp, eta, model="better-dipole")
+        names = [k for k, _ in m.named_parameters()]
+
+        def f(*params):
+            return torch.func.functional_call(m, dict(zip(names, params, strict=True)),
+                                              (xi, n, wi, xo, n, wo))
+
+        assert torch.autograd.gradcheck(f, [p.detach().clone().requires_grad_()
+                                            for p in m.parameters()])
+
     def test_gradcheck(self):
         m = bssrdf.DiffuseBSSRDF.from_parameters(torch.tensor([0.02], dtype=F64),
                                                  torch.tensor([1.5], dtype=F64),
@@ -110,8 +134,54 @@ class TestSingleScattering:
             total = 2 * math.pi * 2 * (bssrdf.henyey_greenstein(c, g) * w).sum()
             assert total.item() == pytest.approx(1.0, abs=1e-6)
 
-    def test_jensen_bssrdf_parts(self):
-        m = bssrdf.JensenBSSRDF(torch.tensor([0.01]), torch.tensor([2.0]), g=0.5, eta=1.3)
-        torch.testing.assert_close(m.diffuse.profile.sigma_s_prime, torch.tensor([1.0]))
-        n = torch.tensor([[0.0, 0.0, 1.0]])
-        assert m.single_scattering(n, n, n).shape == (1, 1)
+    def test_edge_cases_have_no_nan(self):
+        # eta < 1 beyond the critical angle, grazing and below-horizon directions at eta = 1
+        n = torch.tensor([0.0, 0.0, 1.0], dtype=F64).expand(4, 3)
+        th = torch.tensor([72.0, 90.0, 100.0, 30.0], dtype=F64).deg2rad()
+        w = torch.stack([torch.sin(th), torch.zeros_like(th), torch.cos(th)], -1)
+        w = w.clone().requires_grad_()
+        for eta_v in (0.8, 1.0, 1.3):
+            eta = torch.tensor(eta_v, dtype=F64, requires_grad=True)
+            f = bssrdf.single_scattering_brdf(w, n[:1].expand(4, 3) * 0 + n, n,
+                                              torch.tensor([0.1], dtype=F64),
+                                              torch.tensor([0.9], dtype=F64), 0.3, eta)
+            assert torch.isfinite(f).all()
+            gw, ge = torch.autograd.grad(f.sum(), (w, eta))
+            assert torch.isfinite(gw).all() and torch.isfinite(ge).all()
+        f = bssrdf.single_scattering_brdf(w.detach(), n, n, torch.tensor([0.1], dtype=F64),
+                                          torch.tensor([0.9], dtype=F64), 0.0, 0.8)
+        assert f[0].item() == 0.0 and f[3].item() > 0  # 72 deg is beyond asin(0.8) = 53 deg
+
+    def test_gradcheck(self):
+        n = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]], dtype=F64)
+        wi = torch.nn.functional.normalize(torch.tensor([[0.3, 0.1, 0.9], [0.5, -0.2, 0.6]],
+                                                        dtype=F64), dim=-1).requires_grad_()
+        wo = torch.nn.functional.normalize(torch.tensor([[-0.2, 0.4, 0.8], [0.1, 0.1, 0.9]],
+                                                        dtype=F64), dim=-1).requires_grad_()
+        sa = torch.tensor([0.05, 0.2], dtype=F64, requires_grad=True)
+        ss = torch.tensor([2.0, 1.0], dtype=F64, requires_grad=True)
+        eta = torch.tensor(1.4, dtype=F64, requires_grad=True)
+        assert torch.autograd.gradcheck(
+            lambda a, b, c, d, e: bssrdf.single_scattering_brdf(a, b, n, c, d, 0.4, e),
+            (wi, wo, sa, ss, eta))
+        c = torch.linspace(-0.9, 0.9, 5, dtype=F64, requires_grad=True)
+        g = torch.tensor(0.6, dtype=F64, requires_grad=True)
+        assert torch.autograd.gradcheck(bssrdf.henyey_greenstein, (c, g))
+
+    def test_jensen_bssrdf_one_parameter_set(self):
+        m = bssrdf.JensenBSSRDF(torch.tensor([0.01], dtype=F64), torch.tensor([2.0], dtype=F64),
+                                g=0.5, eta=1.3)
+        assert m.sigma_a.dtype == F64
+        torch.testing.assert_close(m.sigma_s_prime, torch.tensor([1.0], dtype=F64))
+        n = torch.tensor([[0.0, 0.0, 1.0]], dtype=F64)
+        x = torch.zeros(1, 3, dtype=F64)
+        y = torch.tensor([[1.0, 0.0, 0.0]], dtype=F64)
+        (m.diffuse(x, n, n, y, n, n).sum() + m.single_scattering(n, n, n).sum()).backward()
+        assert m.log_sigma_s.grad is not None and m.log_sigma_a.grad is not None
+        with torch.no_grad():
+            m.log_sigma_s += 1.0  # one update moves both terms
+        ref = bssrdf.diffuse_bssrdf(x, n, n, y, n, n, m.sigma_a, m.sigma_s * 0.5, m.eta)
+        torch.testing.assert_close(m(x, n, n, y, n, n), ref)
+        ss = bssrdf.single_scattering_brdf(n, n, n, m.sigma_a, m.sigma_s, 0.5, m.eta)
+        torch.testing.assert_close(m.single_scattering(n, n, n), ss)
+        assert "g=0.5" in repr(m) and "mm^-1" in repr(m)

@@ -54,11 +54,18 @@ def test_profile_better_dipole_table(capsys):
     (["profile", "--material", "jade"], "name must be one of the presets"),
     (["profile", "--r-max", "-3"], "--r-max must be a positive number of mm; got -3.0"),
     (["profile", "--eta", "0"], "--eta must be > 0; got 0.0"),
+    (["profile", "--eta", "4"], "eta must lie in [1.0, 3.0]; got 4.0"),
 ])
 def test_bad_input_one_line(args, msg):
     p = run(*args)
     assert p.returncode == 2
     assert msg in p.stderr
+    assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+def test_os_error_is_one_line(tmp_path):
+    p = run("profile", "--out", str(tmp_path))  # a directory
+    assert p.returncode == 2 and "torchsss profile: error:" in p.stderr
     assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
 
 

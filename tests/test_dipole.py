@@ -203,7 +203,8 @@ class TestAnnulus:
         np.testing.assert_allclose(g.numpy(), coef[0], rtol=1e-5)
 
     def test_errors(self):
-        with pytest.raises(ValueError, match=r"dipole_rd_annulus\(\): r_hi must be > r_lo"):
+        with pytest.raises(ValueError, match=r"dipole_rd_annulus\(\): r_hi must be > r_lo; "
+                                             r"got \(r_lo, r_hi\) = \[\(1.0, 1.0\)\]"):
             dipole.dipole_rd_annulus(torch.tensor([1.0]), torch.tensor([1.0]), 0.1, 1.0, 1.3)
         with pytest.raises(ValueError, match=r"model must be one of \['dipole', 'better-dipole'\]"):
             dipole.dipole_rd_annulus(0.0, 1.0, 0.1, 1.0, 1.3, model="pbd")
@@ -251,8 +252,7 @@ class TestInverse:
             back = dipole.alpha_prime_from_reflectance(R, eta)
             # compare in R (the map is steep near alpha' = 1) and in alpha'
             assert (dipole.total_diffuse_reflectance(back, eta) - R).abs().max() < 1e-12
-            assert (back - a).abs().max() < 1e-10 or eta is None or \
-                (back - a)[a < 1 - 1e-6].abs().max() < 1e-10
+            assert (back - a).abs().max() < 1e-10
 
     def test_monotone(self):
         R = torch.linspace(0, 1, 1001, dtype=F64)
@@ -262,7 +262,7 @@ class TestInverse:
 
     def test_implicit_gradient(self):
         R = torch.tensor([0.05, 0.3, 0.8, 0.97], dtype=F64, requires_grad=True)
-        eta = torch.tensor([1.3, 1.5, 1.0, 1.4], dtype=F64, requires_grad=True)
+        eta = torch.tensor([1.3, 1.5, 1.05, 1.4], dtype=F64, requires_grad=True)
         assert torch.autograd.gradcheck(dipole.alpha_prime_from_reflectance, (R, eta))
         # dalpha/dR = 1 / (dR/dalpha) at the root
         a = dipole.alpha_prime_from_reflectance(R, eta).detach().requires_grad_()
@@ -297,6 +297,21 @@ class TestCoefficientsFromAlbedo:
         torch.testing.assert_close(dipole.total_diffuse_reflectance(sp / st, 1.3), albedo)
         torch.testing.assert_close(1 / torch.sqrt(3 * sa * st), mfp)
 
+    def test_gradcheck(self):
+        albedo = torch.tensor([0.3, 0.9], dtype=F64, requires_grad=True)
+        mfp = torch.tensor([1.0, 4.0], dtype=F64, requires_grad=True)
+        eta = torch.tensor(1.3, dtype=F64, requires_grad=True)
+        assert torch.autograd.gradcheck(dipole.coefficients_from_albedo, (albedo, mfp, eta))
+
+    def test_float32_near_albedo_one(self):
+        sa, sp = dipole.coefficients_from_albedo(torch.tensor([0.9999, 0.99999]),
+                                                 torch.tensor(5.0), 1.3)
+        assert sa.dtype == torch.float32 and torch.isfinite(sa).all() and torch.isfinite(sp).all()
+        ref_sa, ref_sp = dipole.coefficients_from_albedo(
+            torch.tensor([0.9999, 0.99999]).double(), torch.tensor(5.0, dtype=F64), 1.3)
+        torch.testing.assert_close(sa.double(), ref_sa, rtol=1e-6, atol=0)
+        torch.testing.assert_close(sp.double(), ref_sp, rtol=1e-6, atol=0)
+
     def test_errors(self):
         with pytest.raises(ValueError, match=r"coefficients_from_albedo\(\): albedo must be < 1"):
             dipole.coefficients_from_albedo(1.0, 1.0, 1.3)
@@ -323,14 +338,33 @@ class TestModules:
                             torch.tensor([1.0, 2.0], dtype=F64), torch.tensor(1.3, dtype=F64))
         r = torch.tensor([0.1, 1.0, 3.0], dtype=F64)
 
-        def f(la, ls, le):
-            return dipole.dipole_rd(r[:, None], la.exp(), ls.exp(), le.exp())
+        for cls in (dipole.DipoleRd, dipole.BetterDipoleRd):
+            mod = cls(torch.tensor([0.01, 0.1], dtype=F64), torch.tensor([1.0, 2.0], dtype=F64),
+                      torch.tensor(1.3, dtype=F64))
+            names = [k for k, _ in mod.named_parameters()]
 
-        params = [p.detach().clone().requires_grad_() for p in
-                  (m.log_sigma_a, m.log_sigma_s_prime, m.log_eta)]
-        assert torch.autograd.gradcheck(f, params)
+            def f(*params, mod=mod, names=names):
+                return torch.func.functional_call(mod, dict(zip(names, params, strict=True)),
+                                                  (r,))
+
+            assert torch.autograd.gradcheck(f, [p.detach().clone().requires_grad_()
+                                                for p in mod.parameters()])
         m(r).sum().backward()
         assert all(p.grad is not None for p in m.parameters())
+
+    def test_zero_absorption_start_can_learn(self):
+        # Spectralon (sigma_a = 0) starts at the physical floor, from where Adam can move it
+        m = dipole.DipoleRd(torch.tensor([0.0]), torch.tensor([1.5]), 1.3, learn_eta=False)
+        assert m.sigma_a.item() == pytest.approx(dipole.SIGMA_A_FLOOR)
+        r = torch.linspace(0.2, 10, 50)
+        target = dipole.dipole_rd(r, 0.01, 1.5, 1.3)
+        opt = torch.optim.Adam([m.log_sigma_a], lr=0.1)
+        for _ in range(300):
+            opt.zero_grad()
+            loss = ((m(r)[:, 0].log() - target.log()) ** 2).mean()
+            loss.backward()
+            opt.step()
+        assert m.sigma_a.item() == pytest.approx(0.01, rel=0.05)
 
     def test_fit_recovers_parameters(self):
         # a module is a learnable profile: recover sigma_a, sigma_s' from a clean profile

@@ -88,6 +88,23 @@ class TestFresnelReflectance:
         assert torch.autograd.gradcheck(optics.fresnel_reflectance, (c, eta))
         assert torch.autograd.gradcheck(optics.fresnel_transmittance, (c, eta))
 
+    def test_grazing_one_sided_derivative(self):
+        # dF_r/dcos at cos = 0+ against a one-sided difference of the textbook formula
+        c = torch.tensor(0.0, dtype=F64, requires_grad=True)
+        (g,) = torch.autograd.grad(optics.fresnel_reflectance(c, 1.3), c)
+        h = 1e-7
+        fd = (fresnel_ref(math.acos(h), 1.3) - 1.0) / h
+        assert g.item() == pytest.approx(fd, rel=1e-4)
+        assert g.item() == pytest.approx(-6.48, abs=0.01)
+
+    def test_polynomial_range(self):
+        with pytest.raises(ValueError, match=r"fresnel_diffuse_reflectance\(method='polynomial'\)"
+                                             r"\(\): eta must lie in \[1.0, 3.0\]; got 4.0"):
+            optics.fresnel_diffuse_reflectance(4.0)
+        with pytest.raises(ValueError, match=r"eta must lie in \[1.0, 3.0\]; got 0.5"):
+            optics.boundary_factor_A(0.5)
+        assert 0 < optics.fresnel_diffuse_reflectance(4.0, method="exact").item() < 1
+
     def test_gradient_finite_at_edges(self):
         c = torch.tensor([0.0, 1.0], dtype=F64, requires_grad=True)
         eta = torch.tensor(1.0, dtype=F64, requires_grad=True)
@@ -173,11 +190,24 @@ class TestFresnelMoments:
 
     def test_gradcheck_eta(self):
         eta = torch.tensor([0.8, 1.2, 1.45], dtype=F64, requires_grad=True)
-        for m in ("exact", "polynomial"):
+        eta_poly = torch.tensor([1.05, 1.2, 2.5], dtype=F64, requires_grad=True)
+        for m, e in (("exact", eta), ("polynomial", eta_poly)):
             assert torch.autograd.gradcheck(
-                lambda e, m=m: optics.fresnel_diffuse_reflectance(e, m), (eta,))
-            assert torch.autograd.gradcheck(lambda e, m=m: optics.boundary_factor_A(e, m), (eta,))
-        assert torch.autograd.gradcheck(lambda e: optics.fresnel_moment(e, 2), (eta,))
+                lambda x, m=m: optics.fresnel_diffuse_reflectance(x, m), (e,))
+            assert torch.autograd.gradcheck(lambda x, m=m: optics.boundary_factor_A(x, m), (e,))
+        for i in (0, 1, 2, 3):
+            for internal in (True, False):
+                assert torch.autograd.gradcheck(
+                    lambda x, i=i, s=internal: optics.fresnel_moment(x, i, internal=s), (eta,))
+        for i in (1, 2):
+            assert torch.autograd.gradcheck(
+                lambda x, i=i: optics.fresnel_moment(x, i, method="polynomial"), (eta_poly,))
+
+    def test_moment_gradient_at_index_match_is_finite(self):
+        for i in (0, 1, 2):
+            e = torch.tensor(1.0, dtype=F64, requires_grad=True)
+            (g,) = torch.autograd.grad(optics.fresnel_moment(e, i), e)
+            assert torch.isfinite(g)
 
     def test_derivative_against_finite_difference_of_scipy(self):
         e0, h = 1.4, 1e-5
@@ -203,12 +233,17 @@ class TestModules:
         assert "eta=1.4" in repr(m)
         m(c).sum().backward()
         assert m.log_eta.grad is not None
+        m64 = optics.FresnelTransmittance(torch.tensor(1.4, dtype=F64))
+        c64 = torch.tensor([0.2, 0.7], dtype=F64)
+        assert torch.autograd.gradcheck(
+            lambda le: torch.func.functional_call(m64, {"log_eta": le}, (c64,)),
+            (m64.log_eta.detach().clone().requires_grad_(),))
 
     def test_boundary_module_gradcheck(self):
         m = optics.BoundaryFactorA(torch.tensor(1.3, dtype=F64), method="exact")
 
         def f(log_eta):
-            return optics.boundary_factor_A(log_eta.exp(), method="exact")
+            return torch.func.functional_call(m, {"log_eta": log_eta}, ())
 
         assert torch.autograd.gradcheck(f, (m.log_eta.detach().clone().requires_grad_(),))
         torch.testing.assert_close(m(), optics.boundary_factor_A(torch.tensor(1.3, dtype=F64),

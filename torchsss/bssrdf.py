@@ -31,11 +31,19 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from torchsss._checks import TorchSSSValueError, check_nonneg, check_positive, check_range
-from torchsss.dipole import BetterDipoleRd, DipoleRd
+from torchsss._checks import (
+    TorchSSSValueError,
+    check_choice,
+    check_nonneg,
+    check_positive,
+    check_range,
+    common_float,
+)
+from torchsss.dipole import MODELS, SIGMA_A_FLOOR, BetterDipoleRd, DipoleRd, profile_function
 from torchsss.optics import _fresnel_r
 
-__all__ = ["DiffuseBSSRDF", "henyey_greenstein", "single_scattering_brdf", "JensenBSSRDF"]
+__all__ = ["diffuse_bssrdf", "DiffuseBSSRDF", "henyey_greenstein", "single_scattering_brdf",
+           "JensenBSSRDF"]
 
 
 def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -62,20 +70,24 @@ def henyey_greenstein(cos_theta: torch.Tensor, g) -> torch.Tensor:
     return (1.0 - g * g) / (4.0 * torch.pi * (1.0 + g * g - 2.0 * g * cos_theta) ** 1.5)
 
 
-def _refract_cos(cos_outside: torch.Tensor, eta) -> torch.Tensor:
-    """|cos theta'| of the refracted direction inside a medium of relative index eta (> 0)."""
-    return torch.sqrt(1.0 - (1.0 - cos_outside**2) / (eta * eta))
+def _refract_cos(cos_outside: torch.Tensor, eta) -> tuple[torch.Tensor, torch.Tensor]:
+    """|cos theta'| inside a medium of relative index eta, and where a refracted ray exists.
+
+    Snell: cos theta' = sqrt(1 - (1 - cos^2)/eta^2). Where the argument is <= 0 (grazing light at
+    eta = 1, or beyond the critical angle for eta < 1) nothing is transmitted; the double where
+    keeps the square root's gradient finite there.
+    """
+    arg = 1.0 - (1.0 - cos_outside**2) / (eta * eta)
+    ok = arg > 0
+    return torch.sqrt(torch.where(ok, arg, torch.ones_like(arg))), ok
 
 
-def _refracted_direction(w: torch.Tensor, n: torch.Tensor, eta) -> torch.Tensor:
+def _refracted_direction(w: torch.Tensor, n: torch.Tensor, eta, cos_t: torch.Tensor):
     """Propagation direction inside the medium of light arriving along -w (w points outwards)."""
     c = _dot(w, n).unsqueeze(-1)
     eta_t = torch.as_tensor(eta, dtype=w.dtype, device=w.device)
-    if eta_t.dim():
-        eta_t = eta_t.unsqueeze(-1)
-    cos_t = torch.sqrt(torch.clamp(1.0 - (1.0 - c * c) / (eta_t * eta_t), min=0.0))
     # tangential part scales by 1/eta; the normal part points into the medium (-n)
-    return -w / eta_t + (c / eta_t - cos_t) * n
+    return -w / eta_t + (c / eta_t - cos_t.unsqueeze(-1)) * n
 
 
 def single_scattering_brdf(w_i, w_o, n, sigma_a, sigma_s, g, eta) -> torch.Tensor:
@@ -103,24 +115,56 @@ def single_scattering_brdf(w_i, w_o, n, sigma_a, sigma_s, g, eta) -> torch.Tenso
     check_positive(fn, "eta", eta)
     cos_i = _dot(w_i, n).clamp(0.0, 1.0)
     cos_o = _dot(w_o, n).clamp(0.0, 1.0)
+    mu_i, ok_i = _refract_cos(cos_i, eta)
+    mu_o, ok_o = _refract_cos(cos_o, eta)
     # refracted propagation directions; the scattering angle is between in- and out-going
     # propagation: incoming travels along t_i, outgoing along -t_o (towards the surface)
-    t_i = _refracted_direction(w_i, n, eta)
-    t_o = _refracted_direction(w_o, n, eta)
-    cos_phase = -_dot(t_i, t_o)
-    mu_i = _refract_cos(cos_i, eta)
-    mu_o = _refract_cos(cos_o, eta)
+    t_i = _refracted_direction(w_i, n, eta, mu_i)
+    t_o = _refracted_direction(w_o, n, eta, mu_o)
+    cos_phase = (-_dot(t_i, t_o)).clamp(-1.0, 1.0)
     ft = (1.0 - _fresnel_r(cos_i, eta)) * (1.0 - _fresnel_r(cos_o, eta))
     p = henyey_greenstein(cos_phase, g)
     # f = alpha F_t F_t p / (eta^2 (mu_i' + mu_o'))
     geom = (ft * p / (eta * eta * (mu_i + mu_o))).unsqueeze(-1)
     alpha = sigma_s / (sigma_a + sigma_s)
-    visible = ((cos_i > 0) & (cos_o > 0)).unsqueeze(-1)
+    visible = (ok_i & ok_o & (cos_i > 0) & (cos_o > 0)).unsqueeze(-1)
     return torch.where(visible, alpha * geom, torch.zeros_like(alpha * geom))
 
 
+def diffuse_bssrdf(x_i, n_i, w_i, x_o, n_o, w_o, sigma_a, sigma_s_prime, eta,
+                   model: str = "dipole") -> torch.Tensor:
+    """S_d = (1/pi) F_t(eta, w_i) R_d(|x_i - x_o|) F_t(eta, w_o) [mm^-2 sr^-1].
+
+    Args:
+        x_i, x_o: entry and exit points ``(..., 3)`` [mm].
+        n_i, n_o: outward unit normals ``(..., 3)``; w_i, w_o: unit directions ``(..., 3)``
+            towards the light and the viewer.
+        sigma_a, sigma_s_prime: ``(C,)`` [mm^-1]; eta: relative index.
+        model: ``"dipole"`` or ``"better-dipole"``.
+    Returns:
+        ``(..., C)``; 0 where a direction is below its surface.
+    """
+    fn = "diffuse_bssrdf"
+    check_choice(fn, "model", model, MODELS)
+    return _diffuse(fn, x_i, n_i, w_i, x_o, n_o, w_o,
+                    lambda r, e: profile_function(model)(r.unsqueeze(-1), sigma_a, sigma_s_prime,
+                                                         e),
+                    torch.as_tensor(eta, dtype=torch.as_tensor(x_i).dtype))
+
+
+def _diffuse(fn, x_i, n_i, w_i, x_o, n_o, w_o, profile, eta) -> torch.Tensor:
+    _check_vec3(fn, x_i=x_i, n_i=n_i, w_i=w_i, x_o=x_o, n_o=n_o, w_o=w_o)
+    r = torch.linalg.vector_norm(x_i - x_o, dim=-1)
+    cos_i = _dot(w_i, n_i).clamp(0.0, 1.0).unsqueeze(-1)
+    cos_o = _dot(w_o, n_o).clamp(0.0, 1.0).unsqueeze(-1)
+    # F_t at entry and exit; nothing crosses a surface from below it
+    ft_i = (1.0 - _fresnel_r(cos_i, eta)) * (cos_i > 0)
+    ft_o = (1.0 - _fresnel_r(cos_o, eta)) * (cos_o > 0)
+    return ft_i * profile(r, eta) * ft_o / torch.pi
+
+
 class DiffuseBSSRDF(nn.Module):
-    """S_d(x_i, w_i; x_o, w_o) = (1/pi) F_t(eta, w_i) R_d(|x_i - x_o|) F_t(eta, w_o).
+    """Module twin of ``diffuse_bssrdf`` holding a learnable profile.
 
     Args:
         profile: a ``DipoleRd`` or ``BetterDipoleRd`` (holding per-channel sigma_a, sigma_s',
@@ -139,46 +183,71 @@ class DiffuseBSSRDF(nn.Module):
     @classmethod
     def from_parameters(cls, sigma_a, sigma_s_prime, eta=1.3, model: str = "dipole"):
         """Build on a fresh ``DipoleRd`` (``model="dipole"``) or ``BetterDipoleRd``."""
+        check_choice("DiffuseBSSRDF.from_parameters", "model", model, MODELS)
         prof = DipoleRd if model == "dipole" else BetterDipoleRd
-        if model not in ("dipole", "better-dipole"):
-            raise TorchSSSValueError(
-                f"DiffuseBSSRDF.from_parameters(): model must be one of "
-                f"['dipole', 'better-dipole']; got {model!r}"
-            )
         return cls(prof(sigma_a, sigma_s_prime, eta))
 
     def forward(self, x_i, n_i, w_i, x_o, n_o, w_o) -> torch.Tensor:
-        _check_vec3("DiffuseBSSRDF", x_i=x_i, n_i=n_i, w_i=w_i, x_o=x_o, n_o=n_o, w_o=w_o)
-        eta = self.profile.eta
-        r = torch.linalg.vector_norm(x_i - x_o, dim=-1)
-        cos_i = _dot(w_i, n_i).clamp(0.0, 1.0)
-        cos_o = _dot(w_o, n_o).clamp(0.0, 1.0)
-        ft_i = (1.0 - _fresnel_r(cos_i.unsqueeze(-1), eta)) * (cos_i.unsqueeze(-1) > 0)
-        ft_o = (1.0 - _fresnel_r(cos_o.unsqueeze(-1), eta)) * (cos_o.unsqueeze(-1) > 0)
-        return ft_i * self.profile(r) * ft_o / torch.pi
+        return _diffuse("DiffuseBSSRDF", x_i, n_i, w_i, x_o, n_o, w_o,
+                        lambda r, e: self.profile(r), self.profile.eta)
 
 
 class JensenBSSRDF(nn.Module):
-    """S = S^(1) + S_d of Jensen 2001 for a homogeneous half-space.
+    """S = S^(1) + S_d of Jensen 2001 for a homogeneous half-space, on one set of parameters.
 
-    ``diffuse(...)`` is ``DiffuseBSSRDF``; ``single_scattering(w_i, w_o, n)`` is the BRDF
-    ``single_scattering_brdf`` (S^(1) integrated over the entry point). Holds ``sigma_a``,
-    ``sigma_s`` (unreduced), ``g`` and ``eta``; the diffusion term uses sigma_s' = sigma_s (1 - g).
+    Holds learnable ``sigma_a`` and ``sigma_s`` (unreduced, ``(C,)`` mm^-1, log-parametrized),
+    a fixed Henyey-Greenstein ``g`` and a learnable ``eta``. The diffusion term uses
+    sigma_s' = sigma_s (1 - g), the single-scattering term sigma_s and g, so both always describe
+    the same medium. ``forward`` / ``diffuse(...)`` give S_d; ``single_scattering(w_i, w_o, n)``
+    gives the BRDF ``single_scattering_brdf`` (S^(1) integrated over the entry point). The dtype
+    follows ``sigma_a``.
     """
 
     def __init__(self, sigma_a, sigma_s, g=0.0, eta=1.3, model: str = "dipole"):
         super().__init__()
-        sigma_a = torch.as_tensor(sigma_a, dtype=torch.get_default_dtype())
-        sigma_s = torch.as_tensor(sigma_s, dtype=sigma_a.dtype)
-        check_range("JensenBSSRDF", "g", torch.as_tensor(g, dtype=sigma_a.dtype), -0.999, 0.999)
+        fn = "JensenBSSRDF"
+        check_choice(fn, "model", model, MODELS)
+        t = common_float(fn, sigma_a=sigma_a, sigma_s=sigma_s, eta=eta)
+        check_nonneg(fn, "sigma_a", t["sigma_a"])
+        check_positive(fn, "sigma_s", t["sigma_s"])
+        check_positive(fn, "eta", t["eta"])
+        check_range(fn, "g", torch.as_tensor(float(g)), -0.999, 0.999)
         self.g = float(g)
-        self.diffuse = DiffuseBSSRDF.from_parameters(sigma_a, sigma_s * (1.0 - self.g), eta, model)
-        self.register_buffer("sigma_s", sigma_s)
+        self.model = model
+        self.log_sigma_a = nn.Parameter(torch.log(t["sigma_a"].clamp_min(SIGMA_A_FLOOR)))
+        self.log_sigma_s = nn.Parameter(torch.log(t["sigma_s"]))
+        self.log_eta = nn.Parameter(torch.log(t["eta"]))
+
+    @property
+    def sigma_a(self) -> torch.Tensor:
+        return self.log_sigma_a.exp()
+
+    @property
+    def sigma_s(self) -> torch.Tensor:
+        return self.log_sigma_s.exp()
+
+    @property
+    def sigma_s_prime(self) -> torch.Tensor:
+        return self.sigma_s * (1.0 - self.g)
+
+    @property
+    def eta(self) -> torch.Tensor:
+        return self.log_eta.exp()
+
+    def diffuse(self, x_i, n_i, w_i, x_o, n_o, w_o) -> torch.Tensor:
+        return diffuse_bssrdf(x_i, n_i, w_i, x_o, n_o, w_o, self.sigma_a, self.sigma_s_prime,
+                              self.eta, self.model)
 
     def single_scattering(self, w_i, w_o, n) -> torch.Tensor:
-        prof = self.diffuse.profile
-        return single_scattering_brdf(w_i, w_o, n, prof.sigma_a, self.sigma_s, self.g, prof.eta)
+        return single_scattering_brdf(w_i, w_o, n, self.sigma_a, self.sigma_s, self.g, self.eta)
 
     def forward(self, x_i, n_i, w_i, x_o, n_o, w_o) -> torch.Tensor:
         """S_d only (S^(1) is a distribution in x_i; add ``single_scattering`` as a BRDF)."""
         return self.diffuse(x_i, n_i, w_i, x_o, n_o, w_o)
+
+    def extra_repr(self) -> str:
+        def fmt(x):
+            return "[" + ", ".join(f"{v:.4g}" for v in x.detach().flatten().tolist()) + "]"
+
+        return (f"sigma_a={fmt(self.sigma_a)} mm^-1, sigma_s={fmt(self.sigma_s)} mm^-1, "
+                f"g={self.g}, eta={fmt(self.eta)}, model={self.model!r}")

@@ -42,6 +42,10 @@ __all__ = [
 ]
 
 MODELS = ("dipole", "better-dipole")
+# Modules store log(sigma_a); sigma_a = 0 (Spectralon) starts at this floor [mm^-1] instead, so that
+# gradient descent can still move it (from log(tiny) = -87 no optimizer step would). 1e-6 mm^-1 is a
+# diffuse mean free path of metres for any sigma_s': no absorption on an object's scale.
+SIGMA_A_FLOOR = 1e-6
 _FRESNEL_METHODS = ("polynomial", "exact")
 
 
@@ -258,8 +262,10 @@ def dipole_rd_annulus(
     r_lo, r_hi = t["r_lo"], t["r_hi"]
     check_nonneg(fn, "r_lo", r_lo)
     if not bool(torch.all(r_hi > r_lo)):
-        bad = (r_hi <= r_lo).nonzero()[0].tolist() if r_hi.dim() else []
-        raise TorchSSSValueError(f"{fn}(): r_hi must be > r_lo; got r_hi <= r_lo at index {bad}")
+        bad = r_hi <= r_lo
+        lo_bad, hi_bad = r_lo.expand_as(bad)[bad].tolist(), r_hi.expand_as(bad)[bad].tolist()
+        pairs = list(zip(lo_bad[:3], hi_bad[:3], strict=True))
+        raise TorchSSSValueError(f"{fn}(): r_hi must be > r_lo; got (r_lo, r_hi) = {pairs}")
     _, sa, sp, eta = _params(fn, r_lo, t["sigma_a"], t["sigma_s_prime"], t["eta"])
     geo = _Geometry(sa, sp, eta, model, fresnel)
     s = geo.sigma_tr
@@ -417,11 +423,16 @@ def coefficients_from_albedo(albedo, mfp, eta, fresnel: str = "polynomial"):
             f"sigma_t' for a finite diffuse mean free path); got {t['albedo'].max().item()}"
         )
     check_positive(fn, "mfp", t["mfp"])
-    a = alpha_prime_from_reflectance(t["albedo"], t["eta"], fresnel=fresnel)
-    sigma_tr = 1.0 / t["mfp"]
+    # in float64 whatever the input: near albedo 1, 1 - alpha' is ~1e-10 and rounds to 0 in float32
+    dtype = t["albedo"].dtype
+    albedo, mfp, eta = (t[k].to(torch.float64) for k in ("albedo", "mfp", "eta"))
+    a = alpha_prime_from_reflectance(albedo, eta, fresnel=fresnel)
+    sigma_tr = 1.0 / mfp
     sigma_t_prime = sigma_tr / torch.sqrt(3.0 * (1.0 - a))
     sigma_s_prime = a * sigma_t_prime
-    return sigma_t_prime - sigma_s_prime, sigma_s_prime
+    # sigma_a = sigma_t' (1 - alpha'), written without the cancellation of sigma_t' - sigma_s'
+    sigma_a = sigma_t_prime * (1.0 - a)
+    return sigma_a.to(dtype), sigma_s_prime.to(dtype)
 
 
 # --------------------------------------------------------------------------------------------
@@ -443,8 +454,7 @@ class _ProfileModule(nn.Module):
         check_positive(name, "sigma_s_prime", t["sigma_s_prime"])
         check_positive(name, "eta", t["eta"])
         check_choice(name, "fresnel", fresnel, _FRESNEL_METHODS)
-        tiny = torch.finfo(t["sigma_a"].dtype).tiny
-        self.log_sigma_a = nn.Parameter(torch.log(t["sigma_a"].clamp_min(tiny)))
+        self.log_sigma_a = nn.Parameter(torch.log(t["sigma_a"].clamp_min(SIGMA_A_FLOOR)))
         self.log_sigma_s_prime = nn.Parameter(torch.log(t["sigma_s_prime"]))
         log_eta = torch.log(t["eta"])
         if learn_eta:

@@ -46,6 +46,9 @@ __all__ = [
 ]
 
 _METHODS = ("polynomial", "exact")
+# where the F_dr polynomial is a fit (Jensen 2001 fitted eta > 1; it exceeds 1 from eta ~ 3.9 and
+# goes negative below ~0.85, giving A <= 0); use method="exact" outside it
+_POLY_RANGE = (1.0, 3.0)
 
 
 def _fresnel_r(cos_i: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
@@ -53,7 +56,9 @@ def _fresnel_r(cos_i: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
     # Snell: sin^2(theta_t) = (1 - cos^2(theta_i)) / eta^2
     sin2_t = (1.0 - cos_i * cos_i) / (eta * eta)
     arg = 1.0 - sin2_t
-    ok = (arg > 0) & (cos_i > 0)  # transmitted wave exists and incidence is not grazing
+    # a transmitted wave exists; at grazing incidence with eta > 1 the formulas give F_r = 1 with
+    # the right one-sided derivative, so cos_i = 0 stays on this branch
+    ok = arg > 0
     # double-where keeps sqrt and the divisions away from 0 in the branch that is not taken
     cos_t = torch.sqrt(torch.where(ok, arg, torch.ones_like(arg)))
     ci = torch.where(ok, cos_i, torch.ones_like(cos_i))
@@ -129,8 +134,10 @@ def _moment_dense_side(eta: torch.Tensor, i: int) -> torch.Tensor:
     """
     x, w = _quad_nodes(eta)
     e = eta.unsqueeze(-1)
-    mu_c2 = torch.clamp(1.0 - 1.0 / (eta * eta), min=0.0)
-    tir = mu_c2 ** ((i + 1) / 2.0) / (i + 1)
+    mu_c2 = 1.0 - 1.0 / (eta * eta)
+    pos = mu_c2 > 0
+    # (double where: mu_c^(i+1) has an infinite derivative at eta = 1 for i = 0)
+    tir = torch.where(pos, torch.where(pos, mu_c2, 1.0) ** ((i + 1) / 2.0), 0.0) / (i + 1)
     mu = torch.sqrt(1.0 - (1.0 - x * x) / (e * e))
     integrand = _fresnel_r(x, e) * mu ** (i - 1) * x
     return tir + (integrand * w).sum(-1) / (eta * eta)
@@ -201,6 +208,7 @@ def fresnel_diffuse_reflectance(eta, method: str = "polynomial") -> torch.Tensor
     ``"polynomial"``: F_dr = -1.440/eta^2 + 0.710/eta + 0.668 + 0.0636 eta (Jensen et al. 2001,
     eq. 5; accurate to about 5e-4 for eta in [1.1, 2], 0.0016 at eta = 1).
     ``"exact"``: F_dr = 2 C_1 = 2 int_0^1 F_r(mu) mu dmu by quadrature (0 at eta = 1).
+    The polynomial is accepted for 1 <= eta <= 3 only (outside its fit it leaves [0, 1)).
 
     Args:
         eta: n_medium / n_outside (``> 0``), any shape.
@@ -214,6 +222,7 @@ def fresnel_diffuse_reflectance(eta, method: str = "polynomial") -> torch.Tensor
     e = common_float(fn, eta=eta)["eta"]
     check_positive(fn, "eta", e)
     if method == "polynomial":
+        check_range(fn + "(method='polynomial')", "eta", e, *_POLY_RANGE)
         # F_dr(eta) = -1.440/eta^2 + 0.710/eta + 0.668 + 0.0636 eta   (Jensen 2001, eq. 5)
         return -1.440 / (e * e) + 0.710 / e + 0.668 + 0.0636 * e
     return 2.0 * _moment_exact(e, 1, internal=True)

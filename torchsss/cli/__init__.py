@@ -70,8 +70,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         rc = args.func(args)
-    except (CLIError, ValueError, FileNotFoundError, KeyError) as exc:
+    except (CLIError, ValueError, OSError, KeyError) as exc:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        if isinstance(exc, OSError) and exc.filename and str(exc.filename) not in str(msg):
+            msg = f"{exc.strerror or exc}: {exc.filename}"
         print(f"torchsss {args.command}: error: {msg}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
