@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import trimesh
@@ -147,12 +149,88 @@ class TestBuildAtlas:
                                  r"got 0.0"),
         ({"texels_per_mm": 2.0, "padding": -1}, r"padding must be an int >= 0; got -1"),
         ({"texels_per_mm": 2.0, "resolution": 4}, r"resolution must be None or an int in"),
-        ({"texels_per_mm": 50.0, "resolution": 64}, r"texels_per_mm must fit the charts into one "
+        ({"texels_per_mm": 1.75, "resolution": 64}, r"texels_per_mm must fit the charts into one "
                                                     r"64x64 atlas; got \d+ atlases"),
+        ({"texels_per_mm": 50.0, "resolution": 64}, r"texels_per_mm must fit the charts into one "
+                                                    r"64x64 atlas; got charts of about "
+                                                    r"3\.1\d+e\+06 texels .* more than its 4096"),
     ])
     def test_errors(self, sphere, kw, msg):
         with pytest.raises(AtlasError, match=msg):
             build_atlas(sphere, **kw)
+
+    @pytest.mark.parametrize("method", ["xatlas", "fast"])
+    @pytest.mark.parametrize(("name", "tpm"), [("thin_slab", 8.0), ("rounded_box", 8.0)])
+    def test_area_sums_exactly_per_chart(self, name, tpm, method):
+        # -1.35% (thin slab) / -0.84% (rounded box) with xatlas before the per-chart rescale
+        m = builtin(name, 20.0, n_faces=3000)
+        a = build_atlas(m, texels_per_mm=tpm, method=method)
+        assert a.area_mm2.sum(dtype=np.float64) == pytest.approx(m.area, rel=1e-5)
+        per_chart = np.bincount(a.chart_id[a.mask], a.area_mm2[a.mask].astype(np.float64),
+                                a.n_charts)
+        f3 = a.vertices[a.faces]
+        fa = 0.5 * np.linalg.norm(np.cross(f3[:, 1] - f3[:, 0], f3[:, 2] - f3[:, 0]), axis=1)
+        want = np.bincount(a.face_chart, fa, a.n_charts)
+        hit = per_chart > 0
+        np.testing.assert_allclose(per_chart[hit], want[hit], rtol=1e-5)
+        lo, hi = a.info["area_chart_scale"]
+        assert 0.8 < lo <= hi < 1.25
+
+    @pytest.mark.parametrize("tpm", [1e6, 2000.0])
+    def test_size_refused_before_parametrizing(self, sphere, tpm, monkeypatch):
+        # xatlas segfaults at 1e6 and takes minutes / 3 GB at 2000: never reach it
+        from torchsss import atlas as atlas_mod
+
+        def boom(*a, **k):
+            raise RuntimeError("parametrizer called")
+
+        monkeypatch.setattr(atlas_mod, "_xatlas", boom)
+        monkeypatch.setattr(atlas_mod, "_fast", boom)
+        msg = (r"build_atlas\(\): the atlas must have at most 67108864 texels; got an estimated "
+               r"[\d.]+e\+\d+ \(texels_per_mm=" + re.escape(f"{tpm:g}")
+               + r"\^2 x 1250.\d+ mm\^2 / 0.5 fill\); lower texels_per_mm to at most 163.8")
+        for method in ("xatlas", "fast"):
+            with pytest.raises(AtlasError, match=msg):
+                build_atlas(sphere, tpm, method=method)
+
+    def test_size_refused_for_mesh_uvs(self):
+        m = builtin("plane", 10.0, n_faces=50)
+        m.visual = trimesh.visual.TextureVisuals(uv=(m.vertices[:, :2] + 5.0) / 10.0)
+        with pytest.raises(AtlasError, match=r"at most 67108864 texels; got about 1e\+10"):
+            build_atlas(m, 1e4)
+
+    def test_mirrored_mesh_uvs_refused(self):
+        # the two halves of the plane map onto the same UV square: texel areas summed to 25 mm^2
+        m = builtin("plane", 10.0, n_faces=200)
+        x, y = m.vertices[:, 0], m.vertices[:, 1]
+        m.visual = trimesh.visual.TextureVisuals(uv=np.stack([np.abs(x) / 5, (y + 5) / 10], 1))
+        with pytest.raises(AtlasError, match=r"mesh UVs must not overlap themselves; got [1-9]\d* "
+                                             r"folded edges .* and [1-9]\d* texels claimed by two "
+                                             r"faces .* use_mesh_uv=False"):
+            build_atlas(m, 5.0)
+        a = build_atlas(m, 5.0, use_mesh_uv=False)
+        assert a.area_mm2.sum(dtype=np.float64) == pytest.approx(100.0, rel=1e-5)
+
+    def test_overlapping_charts_refused(self):
+        # two separate sheets with the same UVs: no fold, but every texel claimed twice
+        p = builtin("plane", 10.0, n_faces=200)
+        v = np.concatenate([p.vertices, p.vertices + [0.0, 0.0, 3.0]])
+        f = np.concatenate([p.faces, p.faces + len(p.vertices)])
+        m = trimesh.Trimesh(v, f, process=False)
+        m.visual = trimesh.visual.TextureVisuals(uv=(v[:, :2] + 5.0) / 10.0)
+        with pytest.raises(AtlasError, match=r"got 0 folded edges .* and 2\d\d\d texels claimed by "
+                                             r"two faces .* in the 50x50 atlas"):
+            build_atlas(m, 5.0)
+
+    def test_subtexel_fold_refused(self):
+        # one interior UV vertex pushed across its neighbour's edge by less than a texel
+        m = builtin("plane", 10.0, n_faces=200)
+        uv = (m.vertices[:, :2] + 5.0) / 10.0
+        k = int(np.argmin(np.linalg.norm(m.vertices[:, :2] - [1.0, 1.0], axis=1)))
+        uv[k, 0] += 0.1 + 0.004  # the grid step is 0.1; a texel is 0.02 at 5 texels/mm
+        m.visual = trimesh.visual.TextureVisuals(uv=uv)
+        with pytest.raises(AtlasError, match=r"got [1-9]\d* folded edges"):
+            build_atlas(m, 5.0)
 
     def test_mesh_uvs_out_of_range(self):
         m = builtin("plane", 10.0, n_faces=50)
@@ -226,3 +304,15 @@ class TestAtlasCLI:
                      str(tmp_path / "x.npz")]) == 2
         assert "texels_per_mm must be a finite number > 0" in capsys.readouterr().err
         assert not (tmp_path / "x.npz").exists()
+
+    def test_huge_density_is_a_clean_error(self, tmp_path, capsys, monkeypatch):
+        # used to segfault inside xatlas (rc 139); never let the test reach it
+        from torchsss import atlas as atlas_mod
+        from torchsss.cli import main
+
+        monkeypatch.setattr(atlas_mod, "_xatlas", lambda *a, **k: pytest.fail("xatlas called"))
+        assert main(["atlas", "builtin:sphere", "--texels-per-mm", "1e6", "--out",
+                     str(tmp_path / "a.npz")]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "at most 67108864 texels; got an estimated" in err
+        assert not (tmp_path / "a.npz").exists()

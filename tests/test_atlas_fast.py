@@ -55,7 +55,7 @@ def test_no_texel_claimed_twice(case):
 
 def test_texel_areas_sum_to_mesh_area(case):
     _, mesh, a = case
-    assert a.area_mm2.sum(dtype=np.float64) == pytest.approx(mesh.area, rel=0.01)
+    assert a.area_mm2.sum(dtype=np.float64) == pytest.approx(mesh.area, rel=1e-5)  # per chart
 
 
 def test_positions_on_mesh(case):
@@ -128,10 +128,12 @@ def test_fixed_resolution_and_errors():
     m = builtin("sphere", 20.0, n_faces=1280)
     a = build_atlas(m, 2.0, resolution=128, method="fast")
     assert (a.H, a.W) == (128, 128)
-    assert a.area_mm2.sum(dtype=np.float64) == pytest.approx(m.area, rel=0.03)
+    assert a.area_mm2.sum(dtype=np.float64) == pytest.approx(m.area, rel=1e-5)
     with pytest.raises(AtlasError, match=r"build_atlas\(\): texels_per_mm must fit the charts "
                                          r"into one 64x64 atlas; got a \d+x\d+ packing"):
-        build_atlas(m, 50.0, resolution=64, method="fast")
+        build_atlas(m, 1.75, resolution=64, method="fast")
+    with pytest.raises(AtlasError, match=r"into one 64x64 atlas; got charts of about"):
+        build_atlas(m, 50.0, resolution=64, method="fast")  # refused before packing
     with pytest.raises(AtlasError, match=r"method must be one of 'xatlas', 'fast', 'auto'; "
                                          r"got 'nope'"):
         build_atlas(m, 2.0, method="nope")

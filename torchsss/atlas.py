@@ -30,6 +30,7 @@ __all__ = ["Atlas", "AtlasError", "build_atlas", "rasterize", "chart_colors", "w
 
 ATLAS_FORMAT = 1
 _MAX_TEXELS = 8192 * 8192
+_EXPECTED_FILL = 0.5  # charts cover about half of a packed atlas (xatlas and fast)
 
 
 class AtlasError(TorchSSSValueError):
@@ -491,6 +492,61 @@ def _fast(verts, faces, texels_per_mm, padding, resolution):
             (face_id, bary), raster_s)
 
 
+def _check_size(fn: str, texels_per_mm: float, area_mm2: float, resolution: int | None) -> None:
+    """Refuse a density whose atlas could not be built, before the parametrizer runs (xatlas
+    segfaults or runs for minutes at gigabytes on such input).
+
+    The charts alone need ``texels_per_mm^2 * area`` texels; packed they fill about
+    ``_EXPECTED_FILL`` of the atlas. With ``resolution`` the charts must fit its square."""
+    need = texels_per_mm**2 * area_mm2
+    if resolution is not None:
+        if need > resolution * resolution:
+            raise AtlasError(
+                f"{fn}(): texels_per_mm must fit the charts into one {resolution}x{resolution} "
+                f"atlas; got charts of about {need:.4g} texels ({area_mm2:.6g} mm^2 at "
+                f"texels_per_mm={texels_per_mm:g}), more than its {resolution * resolution} "
+                f"(at most texels_per_mm={resolution / math.sqrt(area_mm2):.4g})")
+        return
+    est = need / _EXPECTED_FILL
+    if est > _MAX_TEXELS:
+        raise AtlasError(
+            f"{fn}(): the atlas must have at most {_MAX_TEXELS} texels; got an estimated "
+            f"{est:.4g} (texels_per_mm={texels_per_mm:g}^2 x {area_mm2:.6g} mm^2 / "
+            f"{_EXPECTED_FILL:g} fill); lower texels_per_mm to at most "
+            f"{math.sqrt(_MAX_TEXELS * _EXPECTED_FILL / area_mm2):.4g}")
+
+
+def _uv_conflicts(uv: np.ndarray, faces: np.ndarray, cand, H: int, W: int) -> tuple[int, int]:
+    """Problems of a mesh's own UVs: ``(n_folds, n_texels)``.
+
+    ``n_folds``: edges shared by two faces (same two UV vertices) whose opposite vertices lie
+    strictly on the same side of the edge in UV, i.e. one triangle flipped over the other
+    (mirrored UVs within a chart; exact, whatever the texel size). ``n_texels``: texel centres
+    strictly inside two faces (overlapping or mirrored charts; overlaps finer than a texel
+    claim none)."""
+    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    opp = faces[:, [2, 0, 1]].reshape(-1)
+    key = e[:, 0] * (int(faces.max()) + 1) + e[:, 1]
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    same = np.flatnonzero(ks[1:] == ks[:-1])
+    ia, ib = order[same], order[same + 1]
+    p0, p1 = uv[e[ia, 0]], uv[e[ia, 1]]
+    d = p1 - p0
+
+    def side(q):
+        r = q - p0
+        return d[:, 0] * r[:, 1] - d[:, 1] * r[:, 0]
+
+    sa, sb = side(uv[opp[ia]]), side(uv[opp[ib]])
+    tol = 1e-12 * max(1.0, float(np.abs(d).max()) if len(d) else 1.0) ** 2
+    n_folds = int(((sa * sb > 0) & (np.abs(sa) > tol) & (np.abs(sb) > tol)).sum())
+    t, _, score, _ = cand
+    ts = t[score > 1e-7]
+    n_texels = int((torch.bincount(ts, minlength=H * W) > 1).sum()) if len(ts) else 0
+    return n_folds, n_texels
+
+
 def build_atlas(mesh, texels_per_mm: float, padding: int = 2, *, resolution: int | None = None,
                 use_mesh_uv: bool = True, max_iterations: int | None = None,
                 method: str = "xatlas") -> Atlas:
@@ -539,6 +595,11 @@ def build_atlas(mesh, texels_per_mm: float, padding: int = 2, *, resolution: int
                          f"{method!r}")
     if method == "auto":
         method = "fast" if len(mfaces) >= _AUTO_FAST_FACES else "xatlas"
+    if not ((mfaces >= 0).all() and (mfaces < len(verts)).all()):
+        raise AtlasError(f"{fn}(): mesh faces must index its {len(verts)} vertices; got indices "
+                         f"in [{mfaces.min()}, {mfaces.max()}]")
+    face_a3 = 0.5 * np.linalg.norm(np.cross(verts[mfaces[:, 1]] - verts[mfaces[:, 0]],
+                                            verts[mfaces[:, 2]] - verts[mfaces[:, 0]]), axis=1)
     raster = None
     raster_s = 0.0
     t0 = time.perf_counter()
@@ -555,14 +616,31 @@ def build_atlas(mesh, texels_per_mm: float, padding: int = 2, *, resolution: int
         face_chart = _face_charts_from_connectivity(faces, len(verts))
         e1, e2 = uv[faces[:, 1]] - uv[faces[:, 0]], uv[faces[:, 2]] - uv[faces[:, 0]]
         a_uv = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum()
-        a_3d = 0.5 * np.linalg.norm(np.cross(verts[faces[:, 1]] - verts[faces[:, 0]],
-                                             verts[faces[:, 2]] - verts[faces[:, 0]]), axis=1).sum()
+        a_3d = float(face_a3.sum())
         if a_uv <= 0:
             raise AtlasError(f"{fn}(): mesh UVs must cover a non-zero area; got 0")
-        H = W = resolution or int(math.ceil(texels_per_mm * math.sqrt(a_3d / a_uv)))
+        side = texels_per_mm * math.sqrt(a_3d / a_uv)
+        if resolution is None and side * side > _MAX_TEXELS:
+            raise AtlasError(f"{fn}(): the atlas must have at most {_MAX_TEXELS} texels; got "
+                             f"about {side * side:.4g} (a {math.ceil(side)}-texel square for the "
+                             f"mesh UVs at texels_per_mm={texels_per_mm:g}); lower "
+                             f"texels_per_mm to at most {texels_per_mm * 8192 / side:.4g}")
+        H = W = resolution or int(math.ceil(side))
+        t_r = time.perf_counter()
+        cand = _raster_candidates(uv, faces, H, W)
+        n_folds, n_twice = _uv_conflicts(uv, faces, cand, H, W)
+        if n_folds or n_twice:
+            raise AtlasError(
+                f"{fn}(): mesh UVs must not overlap themselves; got {n_folds} folded edges (a UV "
+                f"triangle flipped over its neighbour, e.g. mirrored UVs) and {n_twice} texels "
+                f"claimed by two faces (overlapping or mirrored charts) in the {W}x{H} atlas "
+                f"(pass use_mesh_uv=False to parametrize the mesh anew)")
+        raster = _resolve_candidates(cand, H, W)
+        raster_s = time.perf_counter() - t_r
         mesh_vertices, _, vmapping = weld(verts, faces)
         info = {"uv_source": "mesh", "n_charts": int(face_chart.max()) + 1}
     elif method == "fast":
+        _check_size(fn, float(texels_per_mm), float(face_a3.sum()), resolution)
         wv, wf, _ = weld(verts, mfaces)
         vmap0, faces, uv, face_chart, H, W, info, raster, raster_s = _fast(
             wv, wf, texels_per_mm, padding, resolution)
@@ -571,6 +649,7 @@ def build_atlas(mesh, texels_per_mm: float, padding: int = 2, *, resolution: int
         mesh_vertices = wv
         atlas_verts = wv[vmapping]
     else:
+        _check_size(fn, float(texels_per_mm), float(face_a3.sum()), resolution)
         wv, wf, _ = weld(verts, mfaces)
         vmap0, faces, uv, face_chart, H, W, info = _xatlas(
             wv, wf, texels_per_mm, padding, resolution, max_iterations)
@@ -580,7 +659,7 @@ def build_atlas(mesh, texels_per_mm: float, padding: int = 2, *, resolution: int
     if H * W > _MAX_TEXELS:
         raise AtlasError(f"{fn}(): the atlas must have at most {_MAX_TEXELS} texels; got "
                          f"{H}x{W} at texels_per_mm={texels_per_mm:g}")
-    t1 = time.perf_counter() - raster_s  # the fast path rasterizes while checking overlaps
+    t1 = time.perf_counter() - raster_s  # fast and mesh UVs rasterize while checking overlaps
     mesh_faces = vmapping[faces]
 
     face_id, bary = raster if raster is not None else rasterize(uv, faces, H, W)
@@ -599,6 +678,20 @@ def build_atlas(mesh, texels_per_mm: float, padding: int = 2, *, resolution: int
     e1, e2 = p2[:, 1] - p2[:, 0], p2[:, 2] - p2[:, 0]
     a2 = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
     ratio = np.where(a2 > 0, a3 / np.where(a2 > 0, a2, 1.0), 0.0)
+    # Texel centres sample each chart's interior; along chart borders the covered area is off by
+    # up to half a texel per border texel (-1.35% on a thin slab at 8 texels/mm with xatlas).
+    # Rescale each chart's texel areas so they sum to the chart's 3D area exactly.
+    n_ch = int(face_chart.max()) + 1
+    tex_chart = face_chart[fid]
+    raw = ratio[fid]
+    got = np.bincount(tex_chart, raw, n_ch)
+    want = np.bincount(face_chart, a3, n_ch)
+    scale = np.where(got > 0, want / np.where(got > 0, got, 1.0), 1.0)
+    texel_area = raw * scale[tex_chart]
+    hit = got > 0
+    info["area_chart_scale"] = ([round(float(scale[hit].min()), 6),
+                                 round(float(scale[hit].max()), 6)] if hit.any() else [1.0, 1.0])
+    info["area_unrasterized_mm2"] = float(want[~hit].sum())  # charts that got no texel
 
     def full(vals, width, dtype, fill=0):
         out = np.full((H, W, width) if width else (H, W), fill, dtype=dtype)
@@ -619,7 +712,7 @@ def build_atlas(mesh, texels_per_mm: float, padding: int = 2, *, resolution: int
         position=full(pos, 3, np.float32),
         normal=full(nrm, 3, np.float32),
         chart_id=full(face_chart[fid], 0, np.int64, -1),
-        area_mm2=full(ratio[fid], 0, np.float32),
+        area_mm2=full(texel_area, 0, np.float32),
         mesh_vertices=mesh_vertices,
         face_chart=face_chart,
         texels_per_mm=float(texels_per_mm),
