@@ -235,6 +235,37 @@ class TestVertexPairs:
         ref = d[np.searchsorted(src, i[sel]), j[sel]]
         np.testing.assert_allclose(vp.geodesic.numpy()[sel], ref, rtol=1e-12)
 
+    def test_geodesic_on_cube_vs_unfolded_distance(self):
+        # pairs on two adjacent faces of a 10 mm cube: the exact geodesic is the straight line
+        # over the two faces unfolded flat; the 3D chord (used before) was up to 29% short
+        import trimesh
+
+        m = trimesh.creation.box(extents=(10.0, 10.0, 10.0))
+        for _ in range(3):
+            m = m.subdivide()
+        v, f = np.asarray(m.vertices), np.asarray(m.faces)
+        vp = op.vertex_pairs(v, 4.0, f, geodesic=True)
+        i, j = vp.index.numpy()
+        on = np.isclose(np.abs(v), 5.0)
+        ax = on.argmax(1)
+        sel = (on.sum(1)[i] == 1) & (on.sum(1)[j] == 1) & (ax[i] != ax[j])  # off the cube edges
+        i, j, geo = i[sel], j[sel], vp.geodesic.numpy()[sel]
+        a, b = ax[i], ax[j]
+        r = np.arange(len(i))
+        c = 3 - a - b  # the shared edge's direction
+        d1 = 5.0 - np.abs(v[i][r, b])  # distance of each point to the shared edge, in its face
+        d2 = 5.0 - np.abs(v[j][r, a])
+        pc, qc = v[i][r, c], v[j][r, c]
+        exact = np.hypot(d1 + d2, pc - qc)
+        mid = (np.abs(pc) <= 2.5) & (np.abs(qc) <= 2.5)  # away from the corners
+        assert mid.sum() > 500
+        ratio = geo[mid] / exact[mid]
+        assert ratio.min() >= 1 - 1e-9 and np.median(ratio) < 1.03 and ratio.max() < 1.1
+        # straight across the edge, perpendicular to it: the path is exact
+        perp = mid & np.isclose(pc, qc)
+        assert perp.any()
+        np.testing.assert_allclose(geo[perp], exact[perp], rtol=1e-9)
+
     def test_geodesic_on_plane_near_euclidean(self):
         m = builtin("plane", 10.0, n_faces=800)
         vp = op.vertex_pairs(m.vertices, 3.0, m.faces, geodesic=True)

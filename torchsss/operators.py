@@ -310,9 +310,21 @@ class VertexPairs(NamedTuple):
     geodesic: torch.Tensor | None
 
 
+def _angle(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Angle between the rows of ``x`` and ``y`` (atan2 of |cross| and dot: accurate near 0, pi)."""
+    return np.arctan2(np.linalg.norm(np.cross(x, y), axis=1), np.einsum("nd,nd->n", x, y))
+
+
 def _mesh_graph(v: np.ndarray, f: np.ndarray):
-    """Edges plus, across each interior edge, the two opposite vertices (the straight line over
-    the unfolded pair of triangles), which removes most of the zig-zag bias of edge paths."""
+    """Edges plus, across each interior edge ``pq``, a shortcut between the two opposite
+    vertices ``a`` and ``b``, which removes most of the zig-zag bias of edge paths.
+
+    The shortcut's length is the straight line over the two triangles unfolded into one plane
+    (law of cosines on ``|pa|``, ``|pb|`` and the angle ``apq + qpb``), not the 3D chord, which
+    cuts through the solid across a crease. It is added only where the unfolded quad
+    ``a p b q`` is convex (both angles at ``p`` and at ``q`` below pi), so the line stays on the
+    two triangles: every graph edge is then the length of a path on the surface, and a graph
+    path is never shorter than the true geodesic."""
     from scipy.sparse import coo_matrix
 
     e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
@@ -321,11 +333,25 @@ def _mesh_graph(v: np.ndarray, f: np.ndarray):
     order = np.argsort(key, kind="stable")
     ks = key[order]
     same = np.flatnonzero(ks[1:] == ks[:-1])
-    a, b = opp[order[same]], opp[order[same + 1]]
-    pairs = np.sort(np.concatenate([e, np.stack([a, b], 1)]), axis=1)
-    pairs = np.unique(pairs[pairs[:, 0] != pairs[:, 1]], axis=0)
-    w = np.linalg.norm(v[pairs[:, 0]] - v[pairs[:, 1]], axis=1)
+    s0, s1 = order[same], order[same + 1]
+    a, b, p, q = opp[s0], opp[s1], e[s0, 0], e[s0, 1]
+    pa, pb, pq = v[a] - v[p], v[b] - v[p], v[q] - v[p]
+    qa, qb = v[a] - v[q], v[b] - v[q]
+    at_p = _angle(pa, pq) + _angle(pb, pq)
+    at_q = _angle(qa, -pq) + _angle(qb, -pq)
+    convex = (at_p < np.pi - 1e-9) & (at_q < np.pi - 1e-9) & (a != b)
+    la, lb = np.linalg.norm(pa, axis=1), np.linalg.norm(pb, axis=1)
+    unfolded = np.sqrt(np.maximum(la**2 + lb**2 - 2.0 * la * lb * np.cos(at_p), 0.0))
+    pairs = np.sort(np.concatenate([e, np.stack([a, b], 1)[convex]]), axis=1)
+    w = np.concatenate([np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1), unfolded[convex]])
+    keep = pairs[:, 0] != pairs[:, 1]
+    pairs, w = pairs[keep], w[keep]
     n = len(v)
+    # one weight per vertex pair: the shortest (a shortcut may coincide with a mesh edge)
+    pk = pairs[:, 0] * n + pairs[:, 1]
+    o = np.lexsort((w, pk))
+    first = o[np.concatenate([[True], pk[o][1:] != pk[o][:-1]])] if len(o) else o
+    pairs, w = pairs[first], w[first]
     rows = np.concatenate([pairs[:, 0], pairs[:, 1]])
     cols = np.concatenate([pairs[:, 1], pairs[:, 0]])
     return coo_matrix((np.concatenate([w, w]), (rows, cols)), shape=(n, n)).tocsr()
@@ -382,9 +408,11 @@ def vertex_pairs(vertices, radius: float, faces=None, geodesic: bool = False, *,
         radius: search radius in mm (pairs with distance <= radius).
         faces: ``(F, 3)``, needed for ``geodesic``.
         geodesic: also compute the surface distance: shortest paths
-            (``scipy.sparse.csgraph.dijkstra``) on the mesh edges plus the across-edge diagonals
-            of adjacent triangles. It is approximate: a few percent long on curved meshes, exact
-            along straight edge chains.
+            (``scipy.sparse.csgraph.dijkstra``) on the mesh edges plus, across each edge, the
+            straight line over the two adjacent triangles unfolded flat (where that quad is
+            convex). Every graph edge is a path on the surface, so the result is never shorter
+            than the true geodesic; it is a few percent long on curved meshes, exact along
+            straight edge chains.
         geodesic_limit: stop the path search at this length; pairs
             farther along the surface get ``inf`` (e.g. the two faces of a thin plate).
             Default ``2 * radius``.
