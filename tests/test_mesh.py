@@ -54,7 +54,10 @@ class TestBuiltin:
     @pytest.mark.parametrize(("kw", "msg"), [
         ({"name": "cube"}, r"builtin\(\): name must be one of"),
         ({"name": "sphere", "size_mm": -1.0}, r"size_mm must be a finite number > 0; got -1.0"),
-        ({"name": "sphere", "n_faces": 1}, r"n_faces must be an int >= 2; got 1"),
+        ({"name": "sphere", "n_faces": 1}, r"n_faces must be an int in \[2, 4000000\]; got 1"),
+        # used to run on (icosphere subdivision 12: 335M faces) until memory ran out
+        ({"name": "sphere", "n_faces": 10**9}, r"n_faces must be an int in \[2, 4000000\]; "
+                                               r"got 1000000000"),
     ])
     def test_errors(self, kw, msg):
         with pytest.raises(ValueError, match=msg):

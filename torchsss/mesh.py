@@ -336,6 +336,9 @@ _BUILTINS = {
 }
 
 
+_MAX_BUILTIN_FACES = 4_000_000  # beyond this the procedural meshes take minutes and gigabytes
+
+
 def builtin_names() -> list[str]:
     """Names accepted by :func:`builtin`."""
     return list(_BUILTINS)
@@ -357,8 +360,9 @@ def builtin(name: str, size_mm: float = 20.0, *, n_faces: int = 5000):
     check_choice("builtin", "name", name, list(_BUILTINS))
     if not (isinstance(size_mm, (int, float)) and math.isfinite(size_mm) and size_mm > 0):
         raise MeshError(f"builtin(): size_mm must be a finite number > 0; got {size_mm!r}")
-    if not (isinstance(n_faces, int) and n_faces >= 2):
-        raise MeshError(f"builtin(): n_faces must be an int >= 2; got {n_faces!r}")
+    if not (isinstance(n_faces, int) and 2 <= n_faces <= _MAX_BUILTIN_FACES):
+        raise MeshError(f"builtin(): n_faces must be an int in [2, {_MAX_BUILTIN_FACES}]; got "
+                        f"{n_faces!r}")
     m = _BUILTINS[name][0](float(size_mm), n_faces)
     m, _ = check_mesh(m, f"builtin {name!r}", fn="builtin")
     return m
