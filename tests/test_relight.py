@@ -73,8 +73,12 @@ class TestLights:
     def test_laser_carries_its_power(self, plane):
         P, w = 2e-3, 1.0
         il = R.illuminate(plane, R.LaserSpot((0.5, 0.5, 30.0), (0, 0, -1), P, radius_mm=w), 1)
-        total = float((il.irradiance[0] * plane.area_mm2).sum())
-        assert total == pytest.approx(P, rel=2e-3)  # Gaussian fully on the 10 mm plate
+        # the Gaussian lies fully on the 10 mm plate: its integral over the plate is P
+        # (quadrature on the texel-centre grid, pitch from the centres' spacing)
+        xs = np.unique(plane.position[plane.mask][:, 0].round(5))
+        pitch = float(np.median(np.diff(xs)))
+        total = float(il.irradiance[0].sum()) * pitch**2
+        assert total == pytest.approx(P, rel=2e-3)
         peak = np.unravel_index(il.irradiance[0].argmax(), il.irradiance[0].shape)
         assert np.linalg.norm(plane.position[peak][:2] - [0.5, 0.5]) < 0.25
         # a beam from below never reaches the front face
