@@ -174,7 +174,10 @@ class EmulatedCamera(Camera):
         if dropped:
             time.sleep(timeout_s)
             raise CameraTimeout(f"camera: no frame within {timeout_s} s")
+        ready = time.monotonic()
         if self.pace:
+            # Frames start no closer than 1 / frame_rate_hz on the sensor's clock (the time spent
+            # rendering here is the camera's readout, not a longer frame period).
             ready = max(t_trig + exposure_ms / 1000.0,
                         self._last_frame_t + 1.0 / self.frame_rate_hz)
             wait = ready - time.monotonic()
@@ -183,8 +186,8 @@ class EmulatedCamera(Camera):
                 raise CameraTimeout(f"camera: no frame within {timeout_s} s")
             if wait > 0:
                 time.sleep(wait)
+        self._last_frame_t = max(ready, t_trig)
         data = self.render(state, exposure_ms)
-        self._last_frame_t = time.monotonic()
         return Frame(data, exposure_ms, time.time(), time.monotonic_ns(), self.saturation)
 
     def _albedo(self, angle_deg: float) -> np.ndarray:
@@ -297,11 +300,26 @@ class GenICamCamera(Camera):
                 if value:
                     getattr(nm, name).value = value
             for name, value in (("ExposureAuto", "Off"), ("GainAuto", "Off"),
-                                ("TriggerSelector", "FrameStart"), ("TriggerMode", "On"),
-                                ("TriggerSource", self.trigger_source)):
+                                ("TriggerSelector", "FrameStart")):
                 if hasattr(nm, name):
                     getattr(nm, name).value = value
+            # Without the trigger the camera free-runs: frames would not belong to the galvo
+            # position and exposure the session set, so these two must take.
+            for name, value in (("TriggerMode", "On"), ("TriggerSource", self.trigger_source)):
+                try:
+                    getattr(nm, name).value = value
+                    got = str(getattr(nm, name).value)
+                except Exception as exc:  # no such node, or not writable
+                    raise CameraError(f"camera: cannot set {name} = {value} "
+                                      f"({type(exc).__name__}: {exc})") from exc
+                if got != value:
+                    raise CameraError(f"camera: {name} = {value} was not applied (reads back "
+                                      f"{got!r})")
             self.width, self.height = int(nm.Width.value), int(nm.Height.value)
+            for name, want in (("Width", self._want["Width"]), ("Height", self._want["Height"])):
+                if want and int(getattr(nm, name).value) != int(want):
+                    raise CameraError(f"camera: {name} = {want} was not applied (reads back "
+                                      f"{getattr(nm, name).value})")
             fmt = str(nm.PixelFormat.value)
             if fmt not in _PIXEL_FORMAT_FULL_SCALE:
                 raise CameraError(f"camera: pixel format must be one of "
@@ -348,8 +366,11 @@ class GenICamCamera(Camera):
             raise CameraTimeout(f"camera: no frame within {timeout_s} s")
         try:
             comp = buf.payload.components[0]
-            data = np.array(comp.data, dtype=np.float32).reshape(int(comp.height),
-                                                                 int(comp.width))
+            w, h = int(comp.width), int(comp.height)
+            if (w, h) != (self.width, self.height) or np.size(comp.data) != w * h:
+                raise CameraError(f"camera: frame of {w}x{h} ({np.size(comp.data)} values), "
+                                  f"expected {self.width}x{self.height}")
+            data = np.array(comp.data, dtype=np.float32).reshape(h, w)
             ts = getattr(buf, "timestamp_ns", None)
         finally:
             buf.queue()

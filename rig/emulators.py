@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import errno
 import os
 import random
 import select
@@ -33,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import RigValueError
 from .protocol import SYNC_ID, FrameError, encode_reply, parse_command
 
 FAULT_KINDS = ("lose", "drop_bytes", "garble", "late", "refuse", "silent", "disconnect")
@@ -54,8 +56,12 @@ class SceneState:
         if self.path is None:
             self._a = np.zeros(n, dtype=np.float64)
         else:
-            if create or not os.path.exists(self.path):
+            if create:
                 np.zeros(n, dtype=np.float64).tofile(self.path)
+            elif not os.path.isfile(self.path) or os.path.getsize(self.path) != 8 * n:
+                raise FileNotFoundError(
+                    errno.ENOENT, f"no emulator scene file {self.path} (camera.scene must be the "
+                    "path `rig emulate` prints)", self.path)
             self._a = np.memmap(self.path, dtype=np.float64, mode="r+", shape=(n,))
         if create or self.path is None:
             self.set(wavelength_nm=635.0, power_mw=1.0)
@@ -83,10 +89,10 @@ class FaultInjector:
         rates = dict(rates or {})
         for k, p in rates.items():
             if k not in FAULT_KINDS:
-                raise ValueError(f"FaultInjector(): fault kind must be one of {list(FAULT_KINDS)};"
-                                 f" got {k!r}")
+                raise RigValueError(f"FaultInjector(): fault kind must be one of "
+                                    f"{list(FAULT_KINDS)}; got {k!r}")
             if not 0.0 <= float(p) <= 1.0:
-                raise ValueError(f"FaultInjector(): rate of {k} must be in [0, 1]; got {p!r}")
+                raise RigValueError(f"FaultInjector(): rate of {k} must be in [0, 1]; got {p!r}")
         self.rates = rates
         self.rng = random.Random(seed)
         self.late_s, self.silent_s, self.down_s = float(late_s), float(silent_s), float(down_s)
@@ -95,12 +101,12 @@ class FaultInjector:
         self.enabled = True
         self._lock = threading.Lock()
 
-    def inject(self, kind: str, count: int = 1) -> None:
-        """Apply ``kind`` to the next ``count`` commands."""
+    def inject(self, kind: str, count: int = 1, *, after: int = 0) -> None:
+        """Apply ``kind`` to the next ``count`` commands, after ``after`` commands without."""
         if kind not in FAULT_KINDS:
-            raise ValueError(f"inject(): kind must be one of {list(FAULT_KINDS)}; got {kind!r}")
+            raise RigValueError(f"inject(): kind must be one of {list(FAULT_KINDS)}; got {kind!r}")
         with self._lock:
-            self._queue.extend([kind] * int(count))
+            self._queue.extend([None] * int(after) + [kind] * int(count))
 
     def next_fault(self) -> str | None:
         with self._lock:
@@ -144,6 +150,9 @@ class SerialEmulator:
         self.faults = faults if faults is not None else FaultInjector()
         self.scene = scene if scene is not None else SceneState()
         self.tick_s = float(tick_s)
+        #: Answer a resent command (same id and text) from the last reply instead of executing it
+        #: again. False models a device without that cache (a real Zaber device has none).
+        self.reply_cache = True
         self.lock = threading.RLock()
         self.events: list[tuple[float, str]] = []
         self.executed: list[str] = []
@@ -276,7 +285,8 @@ class SerialEmulator:
             self._send(encode_reply(cmd.msg_id, False, self.status(), self.warn(), "AGAIN"))
             return
         c = self._cache
-        if cmd.msg_id != SYNC_ID and c is not None and c[0] == cmd.msg_id and c[1] == cmd.text:
+        if (self.reply_cache and cmd.msg_id != SYNC_ID and c is not None and c[0] == cmd.msg_id
+                and c[1] == cmd.text):
             reply = c[2]  # a retry of the command just executed: answer again, do not redo it
         else:
             try:

@@ -19,7 +19,7 @@ import weakref
 from dataclasses import dataclass
 
 from ._checks import check_choice, check_float, check_int
-from .errors import DeviceError, LaserSafetyError
+from .errors import DeviceError, LaserSafetyError, RigValueError
 from .protocol import LineClient, Reply
 from .transport import SerialTransport, Transport
 
@@ -76,6 +76,8 @@ class LaserProjector:
         self.power_mw: float | None = None
         self.shutter_open: bool | None = None
         self.version = ""
+        #: Whether the last reply carried the ``ES`` warning (the e-stop latch is set).
+        self.estop_latched = False
         self._making_safe = False
         self._closed = False
         atexit.register(_atexit_close, weakref.ref(self))
@@ -95,6 +97,7 @@ class LaserProjector:
             self._forget()
             self.make_safe()
             raise
+        self.estop_latched = rep.warn == "ES"
         if rep.warn in ("WD", "ES") and safety_check and self.emitting is not False:
             believed = self.emitting
             self.emitting = False
@@ -114,8 +117,9 @@ class LaserProjector:
         try:
             for text in ("EMIT OFF", "SHUTTER CLOSE"):
                 try:
-                    self.client.request(text, timeout_s=min(self.client.timeout_s, 0.5),
-                                        retries=1)
+                    rep = self.client.request(text, timeout_s=min(self.client.timeout_s, 0.5),
+                                              retries=1)
+                    self.estop_latched = rep.warn == "ES"
                 except (DeviceError, OSError):
                     ok = False
         finally:
@@ -155,13 +159,15 @@ class LaserProjector:
         self.transport.reopen()
         return self.connect()
 
-    def close(self) -> None:
-        """Laser off, shutter closed, link closed (idempotent)."""
+    def close(self, *, make_safe: bool = True) -> None:
+        """Laser off, shutter closed, link closed (idempotent). ``make_safe=False`` only closes
+        the link (``rig status`` is read-only; the device's watchdog still guards the laser)."""
         if self._closed:
             return
         self._closed = True
         try:
-            self.make_safe()
+            if make_safe:
+                self.make_safe()
         finally:
             self.transport.close()
 
@@ -205,6 +211,9 @@ class LaserProjector:
         """Output power in mW, in (0, max_power_mw], sent with 0.01 mW resolution."""
         p = check_float("LaserProjector.set_power", "power_mw", power_mw, 0.0, self.max_power_mw,
                         lo_open=True)
+        if round(p, 2) <= 0.0:
+            raise RigValueError(f"LaserProjector.set_power(): power_mw must be at least 0.01 "
+                                f"(sent with 0.01 mW resolution); got {power_mw!r}")
         self._request(f"POWER {p:.2f}")
         self.power_mw = round(p, 2)
 
@@ -239,7 +248,8 @@ class LaserProjector:
     def emergency_stop(self) -> None:
         """Laser off, shutter closed, latched until :meth:`reset_estop`. Always forgets state."""
         try:
-            self.client.request("ESTOP", retries=max(self.client.retries, 3))
+            rep = self.client.request("ESTOP", retries=max(self.client.retries, 3))
+            self.estop_latched = rep.warn == "ES"
         finally:
             self.emitting = False
             self.shutter_open = False

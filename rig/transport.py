@@ -7,8 +7,17 @@ pseudo-terminals (the emulators) and the scripted transport of :mod:`rig.testing
 
 from __future__ import annotations
 
+import errno
+import os
 import termios
 import time
+
+
+class PortNotFound(FileNotFoundError):
+    """The serial port's path does not exist (ENOENT)."""
+
+    def __str__(self) -> str:
+        return str(self.strerror)
 
 
 class Transport:
@@ -64,6 +73,9 @@ class SerialTransport(Transport):
 
         self.close()
         self._buf.clear()
+        if "://" not in self.port and not os.path.exists(self.port):
+            raise PortNotFound(errno.ENOENT, f"no serial port {self.port} (device not connected, "
+                               "or a wrong path)")
         try:
             self._ser = serial.serial_for_url(self.port, baudrate=self.baudrate,
                                               timeout=self.slice_s,

@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 
 from ._checks import check_float, check_int
-from .errors import DeviceError, DeviceTimeout
+from .errors import DeviceError, DeviceTimeout, ProtocolError
 from .protocol import LineClient, Reply
 from .transport import SerialTransport, Transport
 
@@ -130,12 +130,30 @@ class Turntable:
         self._finish(target, wait)
 
     def move_rel(self, delta_deg: float, wait: bool = True) -> None:
-        """Turn by ``delta_deg`` in [-360, 360]; the position wraps modulo one revolution."""
+        """Turn by ``delta_deg`` in [-360, 360]; the position wraps modulo one revolution.
+
+        ``MOVE REL`` is not idempotent: resent after a lost reply, a device without a reply cache
+        (a real one) moves twice. So on a homed table this reads the position and sends the
+        idempotent ``MOVE ABS`` to the wrapped target; on an unhomed one (``MOVE ABS`` refused) it
+        sends ``MOVE REL`` exactly once, never retried: a lost reply is an error that says the
+        position is unknown.
+        """
         d = check_float("Turntable.move_rel", "delta_deg", delta_deg, -360.0, 360.0)
-        start = self.position_steps()[0] if wait else 0
+        start = self.position_steps()[0]
         delta = self.deg_to_steps(d)
-        self._request(f"MOVE REL {delta}")
-        self._finish((start + delta) % self.steps_per_rev, wait)
+        target = (start + delta) % self.steps_per_rev
+        if self.homed:
+            self._request(f"MOVE ABS {target}")
+        else:
+            try:
+                rep = self.client.request(f"MOVE REL {delta}", retries=0)
+            except (DeviceTimeout, ProtocolError) as exc:
+                raise DeviceError(f"MOVE REL {delta} got no usable reply and is not resent (not "
+                                  "idempotent): the position is unknown; home the table",
+                                  device="turntable", command=exc.command,
+                                  received=exc.received) from exc
+            self.homed = rep.warn != "WH"
+        self._finish(target, wait)
 
     def stop(self) -> None:
         self._request("STOP")

@@ -108,6 +108,7 @@ class TestProjectorValidation:
         (lambda p: p.move(True, 0), r"x must be an integer"),
         (lambda p: p.select_laser(600), r"wavelength_nm must be one of \[635, 532, 476\]; got 600"),
         (lambda p: p.set_power(0), r"power_mw must be in \(0.0, 10.0\]; got 0"),
+        (lambda p: p.set_power(0.004), r"power_mw must be at least 0.01 .*; got 0.004"),
         (lambda p: p.set_power(10.5), r"power_mw must be in \(0.0, 10.0\]; got 10.5"),
         (lambda p: p.set_power(float("nan")), r"power_mw must be in"),
         (lambda p: p.set_watchdog(50), r"watchdog_ms must be an integer in \[100, 60000\]"),
@@ -170,6 +171,14 @@ class TestProjectorSafety:
             p.connect()
             assert p.ping() == "WD"
 
+    def test_estop_latch_is_tracked_on_every_reply(self):
+        with proj([(cmd(5, "PING"), rep(5, "OK IDLE ES")), (cmd(6, "PING"), rep(6))]) as p:
+            p.connect()
+            assert p.estop_latched is False
+            assert p.ping() == "ES" and p.estop_latched is True
+            p.ping()
+            assert p.estop_latched is False
+
     def test_estop_forgets_state_even_on_timeout(self):
         with proj([(cmd(5, "EMIT ON"), rep(5)), *[(cmd(6, "ESTOP"), None)] * 4]) as p:
             p.connect()
@@ -219,11 +228,26 @@ class TestTurntable:
             assert t.is_busy()
 
     def test_move_rel_wraps(self):
+        # Homed: read the position, then the idempotent MOVE ABS to the wrapped target.
         with tt([(cmd(1, "POS?"), rep(1, "OK IDLE -- 35000")),
-                 (cmd(2, "MOVE REL 2000"), rep(2, "OK BUSY --")),
+                 (cmd(2, "MOVE ABS 1000"), rep(2, "OK BUSY --")),
                  (cmd(3, "POS?"), rep(3, "OK IDLE -- 1000"))]) as t:
             t.connect()
             t.move_rel(20.0)
+
+    def test_move_rel_unhomed_is_never_resent(self):
+        with tt([(cmd(1, "POS?"), rep(1, "OK IDLE WH 500")),
+                 (cmd(2, "MOVE REL -1000"), rep(2, "OK BUSY WH")),
+                 (cmd(3, "POS?"), rep(3, "OK IDLE WH 35500"))]) as t:
+            t.connect()
+            t.move_rel(-10.0)
+        # A lost reply: one send only (MOVE REL is not idempotent), then a clear error.
+        with tt([(cmd(1, "POS?"), rep(1, "OK IDLE WH 500")),
+                 (cmd(2, "MOVE REL 1000"), None)]) as t:
+            t.connect()
+            with pytest.raises(DeviceError, match="not resent .not idempotent.: the position is "
+                               "unknown"):
+                t.move_rel(10.0)
 
     def test_stop(self):
         with tt([(cmd(1, "STOP"), rep(1, "OK IDLE --"))]) as t:

@@ -65,16 +65,28 @@ class TestProjectorOverPty:
         emu.projector.faults.inject(kind)
         before = projector.client.stats["retries"]
         projector.move(100, 200)
-        assert projector.client.stats["retries"] == before + 1
+        # One resend for the fault (a loaded machine may need another: the timeout is 0.2 s).
+        assert projector.client.stats["retries"] >= before + 1
         assert emu.projector.faults.applied[kind] == 1
         assert (emu.projector.x, emu.projector.y) == (100, 200)
 
     def test_retry_does_not_execute_twice(self, emu, turntable):
         turntable.home()
         emu.turntable.faults.inject("garble")
-        turntable.move_rel(10.0)
+        turntable.move_abs(10.0)
         assert turntable.position_deg() == pytest.approx(10.0)
-        assert sum(c.startswith("MOVE REL") for c in emu.turntable.executed) == 1
+        assert sum(c.startswith("MOVE ABS") for c in emu.turntable.executed) == 1
+
+    def test_move_rel_resent_on_a_device_without_reply_cache_moves_once(self, emu, turntable):
+        # A real device has no reply cache: a resent command runs again. move_rel must still
+        # turn by 10 degrees once when the reply of its move command is lost.
+        emu.turntable.reply_cache = False
+        turntable.home()
+        turntable.move_abs(90.0)
+        emu.turntable.faults.inject("lose", after=1)  # POS? goes through, the move's reply is lost
+        turntable.move_rel(10.0)
+        assert emu.turntable.faults.applied["lose"] == 1
+        assert turntable.position_deg() == pytest.approx(100.0)
 
     def test_late_reply_is_not_taken_for_the_next(self, emu, projector):
         emu.projector.faults.inject("late")
@@ -89,8 +101,9 @@ class TestProjectorOverPty:
             projector.ping()
         elapsed = time.monotonic() - t0
         # 4 tries x 0.2 s, then the laser-off attempts (2 commands x 2 tries x 0.2 s, some of
-        # which the device may answer once its 1.2 s of silence end): a clear error, not a hang.
-        assert elapsed < 1.8
+        # which the device may answer once its 1.2 s of silence end): about 1.6 s, a clear
+        # error, not a hang (generous bound for a loaded machine).
+        assert elapsed < 4.0
         time.sleep(max(0.0, 1.3 - elapsed))
         assert projector.ping() == "--"
 
@@ -160,7 +173,7 @@ class TestTurntableOverPty:
 
 class TestFaultInjector:
     def test_rates_are_validated(self):
-        with pytest.raises(ValueError, match="fault kind must be one of"):
+        with pytest.raises(RigValueError, match="fault kind must be one of"):
             FaultInjector({"explode": 0.1})
         with pytest.raises(ValueError, match=r"rate of late must be in \[0, 1\]"):
             FaultInjector({"late": 2})

@@ -177,3 +177,54 @@ def test_real_camera():
         long = cam.grab(min(hi, 10.0), timeout_s=5.0)
         assert short.data.shape == (cam.height, cam.width)
         assert long.data.mean() >= short.data.mean()
+
+
+class ReadOnlyNode(Node):
+    """A node the producer refuses to write."""
+
+    @property
+    def value(self):
+        return self._v
+
+    @value.setter
+    def value(self, v):
+        raise AttributeError("node is not writable")
+
+
+@pytest.mark.parametrize("break_it, msg", [
+    (lambda nm: delattr(nm, "TriggerMode"), "cannot set TriggerMode = On"),
+    (lambda nm: setattr(nm, "TriggerSource", ReadOnlyNode("Line0")),
+     "cannot set TriggerSource = Software"),
+    (lambda nm: setattr(nm, "TriggerMode", Node("Off", ignore_writes=True)),
+     "TriggerMode = On was not applied .reads back 'Off'."),
+])
+def test_trigger_that_cannot_be_set_is_an_error(fake_harvesters, break_it, msg):
+    # A free-running camera would deliver frames that belong to no galvo position.
+    def factory():
+        nm = FakeNodeMap()
+        break_it(nm)
+        return nm
+
+    fake_harvesters.node_map_factory = staticmethod(factory)
+    with pytest.raises(CameraError, match=msg):
+        GenICamCamera("/x.cti").open()
+    assert fake_harvesters.last.was_reset  # closed again
+
+
+def test_frame_of_the_wrong_size_is_an_error(fake_harvesters):
+    with GenICamCamera("/x.cti", width=8, height=4) as cam:
+        cam.node_map.Width.value = 6  # the producer changes the ROI behind our back
+        with pytest.raises(CameraError, match=r"frame of 6x4 \(24 values\), expected 8x4"):
+            cam.grab(1.0, timeout_s=0.1)
+        assert fake_harvesters.last.ia.last.queued  # the buffer still went back
+
+
+def test_size_not_applied_is_an_error(fake_harvesters):
+    def factory():
+        nm = FakeNodeMap()
+        nm.Width = Node(8, ignore_writes=True)
+        return nm
+
+    fake_harvesters.node_map_factory = staticmethod(factory)
+    with pytest.raises(CameraError, match="Width = 16 was not applied"):
+        GenICamCamera("/x.cti", width=16).open()
