@@ -8,15 +8,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import time
 
-from .errors import ConfigError, DeviceError, RigError, RigValueError
+from .errors import ConfigError, DeviceError, EmergencyStop, RigError, RigValueError
+
+#: Signals that stop the program like Ctrl-C: the laser is switched off, then it exits (130).
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
 
 
 class _Terminated(KeyboardInterrupt):
-    """SIGTERM, turned into an exception so every ``finally`` (laser off) runs."""
+    """SIGTERM, SIGHUP or SIGQUIT, turned into an exception so every ``finally`` (laser off)
+    runs."""
 
 
 def _on_sigterm(signum, frame):
@@ -24,16 +29,23 @@ def _on_sigterm(signum, frame):
 
 
 def _parse_faults(spec: str) -> dict:
+    from .emulators import FAULT_KINDS
+
     rates = {}
     for item in filter(None, (s.strip() for s in spec.split(","))):
         kind, sep, rate = item.partition("=")
         if not sep:
             raise RigValueError(f"--faults must read kind=rate[,kind=rate...]; got {item!r}")
+        if kind not in FAULT_KINDS:
+            raise RigValueError(f"--faults: kind must be one of {', '.join(FAULT_KINDS)}; "
+                                f"got {kind!r}")
         try:
             rates[kind] = float(rate)
         except ValueError:
             msg = f"--faults: rate of {kind} must be a number; got {rate!r}"
             raise RigValueError(msg) from None
+        if not 0.0 <= rates[kind] <= 1.0:
+            raise RigValueError(f"--faults: rate of {kind} must be in [0, 1]; got {rate}")
     return rates
 
 
@@ -133,8 +145,8 @@ def _devices(args, *, turntable: bool = True):
 
 def cmd_status(args) -> int:
     proj, tt = _devices(args)
-    with proj, tt:
-        ver = proj.identify()  # read-only: a latched watchdog warning stays visible
+    try:  # read-only: VER, STATUS, VER, POS? (no laser-off on exit; the watchdog guards it)
+        ver = proj.identify()  # a latched watchdog warning stays visible
         st = proj.status()
         tver = tt.connect()
         steps, busy = tt.position_steps()
@@ -142,6 +154,9 @@ def cmd_status(args) -> int:
                "turntable": {"version": tver, "steps": steps,
                              "angle_deg": tt.steps_to_deg(steps), "busy": busy,
                              "homed": bool(tt.homed), "steps_per_rev": tt.steps_per_rev}}
+    finally:
+        proj.close(make_safe=False)
+        tt.close()
     if args.json:
         json.dump(out, sys.stdout, indent=2)
         print()
@@ -168,8 +183,46 @@ def cmd_home(args) -> int:
     return 0
 
 
+def _stop_capture(port: str, wait_s: float = 10.0) -> bool | None:
+    """If a capture holds ``port``, signal it to send ESTOP and stop; wait until it let go.
+    Returns None (no capture), True (it stopped) or False (it did not within ``wait_s``)."""
+    from ._runfile import find_capture
+
+    info = find_capture(port)
+    if info is None:
+        return None
+    pid = info["pid"]
+    try:
+        os.kill(pid, signal.SIGUSR1)
+    except ProcessLookupError:
+        return True
+    print(f"rig estop: signalled the running capture (pid {pid}) to send ESTOP", flush=True)
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline:
+        if find_capture(port) is None:
+            return True
+        time.sleep(0.02)
+    return False
+
+
 def cmd_estop(args) -> int:
-    proj, _ = _devices(args, turntable=False)
+    from ._runfile import find_capture
+    from .config import load_config
+
+    port = load_config(args.config).projector.port
+    info = find_capture(port)
+    if args.reset and info is not None:
+        raise RigError(f"a capture (pid {info['pid']}) is running on {port}; stop it first "
+                       "(rig estop)")
+    if not args.reset and _stop_capture(port) is False:
+        print(f"rig estop: error: the capture holding {port} did not stop within 10 s; the laser "
+              "state is unknown: use the hardware emergency stop", file=sys.stderr)
+        return 1
+    try:
+        proj, _ = _devices(args, turntable=False)  # the port is free now: send ESTOP (again)
+    except DeviceError as exc:
+        raise DeviceError(f"{exc} (held by a program that is not a rig capture? use the "
+                          "hardware emergency stop)") from None
     with proj:
         if args.reset:
             proj.client.resync()
@@ -178,6 +231,9 @@ def cmd_estop(args) -> int:
             print("emergency stop cleared; laser off, shutter closed")
         else:
             proj.emergency_stop()
+            if not proj.status().estop:
+                raise DeviceError("ESTOP was acknowledged but the status shows no latch",
+                                  device="projector")
             print("EMERGENCY STOP: laser off, shutter closed, latched (clear: rig estop --reset)")
     return 0
 
@@ -250,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         ap.print_help(sys.stderr)
         return 2
-    old = signal.signal(signal.SIGTERM, _on_sigterm)
+    old = {sig: signal.signal(sig, _on_sigterm) for sig in STOP_SIGNALS}
     try:
         return int(args.func(args) or 0)
     except (ConfigError, RigValueError, FileNotFoundError) as exc:
@@ -262,13 +318,23 @@ def main(argv: list[str] | None = None) -> int:
     except RigError as exc:
         print(f"rig {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        print(f"rig {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except EmergencyStop as exc:
+        print(f"\nrig {args.command}: EMERGENCY STOP from rig estop: "
+              + ("ESTOP sent and acknowledged" if exc.confirmed else "ESTOP not acknowledged")
+              + "; laser off. Clear with rig estop --reset, then continue with --resume",
+              file=sys.stderr)
+        return 130
     except KeyboardInterrupt:
         print(f"\nrig {args.command}: stopped (laser off)"
               + ("; continue with --resume" if args.command == "capture" else ""),
               file=sys.stderr)
         return 130
     finally:
-        signal.signal(signal.SIGTERM, old)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -219,6 +219,7 @@ def parse_config(text: str, *, base: str | os.PathLike = ".", path: str = "") ->
             raise ConfigError(f"{FN}(): camera.cti (the GenTL producer) is needed for "
                               "kind = \"genicam\"")
         plan = _parse_plan(doc, proj.max_power_mw)
+        _check_watchdog(proj, cam, plan)
         t = _table(doc, "session", set(SessionConfig.__dataclass_fields__))
         calib = t.get("calibration", [])
         if not isinstance(calib, list) or not all(isinstance(c, str) for c in calib):
@@ -282,10 +283,26 @@ def _parse_plan(doc: dict, max_power_mw: float) -> PlanConfig:
     exps = _num_list(FN, "plan.exposures_ms", t["exposures_ms"], 0.0, 60000.0, lo_open=True)
     return PlanConfig(
         angles_deg=angles, wavelengths_nm=wls, points=points, exposures_ms=exps,
-        power_mw=check_float(FN, "plan.power_mw", t.get("power_mw", 5.0), 0, max_power_mw,
-                             lo_open=True),
+        power_mw=check_float(FN, "plan.power_mw", t.get("power_mw", 5.0), 0.01, max_power_mw),
         dark_frames=_bool("plan.dark_frames", t.get("dark_frames", True)),
         settle_ms=check_float(FN, "plan.settle_ms", t.get("settle_ms", 0.0), 0, 10000))
+
+
+def _check_watchdog(proj: ProjectorConfig, cam: CameraConfig, plan: PlanConfig) -> None:
+    """The laser stays on, without a command to the projector, through the galvo settling time
+    and through each exposure (the host pings between exposures); each must be well under the
+    watchdog, or the device switches the laser off mid-bracket and the unit is never captured."""
+    limit = proj.watchdog_ms / 2
+    period_ms = 1000.0 / cam.frame_rate_hz
+    for name, ms in [("plan.settle_ms", plan.settle_ms)] + [
+            ("plan.exposures_ms", max(e, period_ms)) for e in plan.exposures_ms]:
+        if ms > limit:
+            what = (f"an exposure of {ms:g} ms (or the camera's frame period)"
+                    if name == "plan.exposures_ms" else f"a settle time of {ms:g} ms")
+            raise ConfigError(f"{FN}(): {name}: {what} is not well under projector.watchdog_ms "
+                              f"= {proj.watchdog_ms} (the laser is on without a command that "
+                              f"long); each must be <= watchdog_ms / 2: raise "
+                              f"projector.watchdog_ms to at least {int(2 * ms + 0.999)}")
 
 
 def load_config(path: str | os.PathLike) -> RigConfig:
@@ -295,4 +312,10 @@ def load_config(path: str | os.PathLike) -> RigConfig:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ConfigError(f"{FN}(): no configuration file {str(p)!r}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{FN}(): {str(p)!r} is a folder, not a configuration file") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{FN}(): {str(p)!r} is not a UTF-8 text file (rig.toml)") from None
+    except OSError as exc:
+        raise ConfigError(f"{FN}(): cannot read {str(p)!r}: {exc.strerror or exc}") from None
     return parse_config(text, base=p.resolve().parent, path=str(p))

@@ -75,3 +75,16 @@ class CameraTimeout(CameraError):
 
 class DiskFullError(RigError):
     """The session's disk has no room for the next frame."""
+
+
+class EmergencyStop(BaseException):
+    """``rig estop`` stopped a running capture (SIGUSR1): ESTOP was sent at once.
+
+    A ``BaseException`` like ``KeyboardInterrupt``, so no ``except Exception`` can swallow it; every
+    ``finally`` (laser off) still runs. ``confirmed`` says whether the device acknowledged ESTOP.
+    """
+
+    def __init__(self, confirmed: bool):
+        self.confirmed = confirmed
+        super().__init__("emergency stop requested" + ("" if confirmed else
+                                                       " (ESTOP not acknowledged)"))

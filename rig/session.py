@@ -14,10 +14,15 @@ Session folder (see docs/rig.md)::
 A frame is finished when its manifest line is complete. The EXR is renamed into place before the
 line is appended, so after a kill -9 at any instant a frame either has its line (and its file) or
 is taken again, and its file is replaced atomically: nothing is lost and nothing is repeated.
+
+Frames are written by one background thread from a bounded queue (:class:`_Writer`), so the camera
+keeps its frame rate while the previous unit is compressed and synced; the writer renames a unit's
+EXRs into place, syncs the folder, then appends their lines, in capture order.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import errno
 import fcntl
@@ -25,7 +30,9 @@ import hashlib
 import json
 import os
 import shutil
+import signal
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -34,15 +41,19 @@ import numpy as np
 
 from . import frames as frameio
 from ._atomic import fsync_path, write_text_atomic
+from ._runfile import RunFile, find_capture
 from .camera import EmulatedCamera, GenICamCamera
 from .config import RigConfig
-from .errors import CameraError, DeviceError, DeviceRefused, RigError
+from .errors import CameraError, DeviceError, DeviceRefused, EmergencyStop, RigError
 from .plan import Plan, Unit, format_duration
 from .projector import LaserProjector
 from .turntable import Turntable
 
 SESSION_FORMAT = "rig-session/1"
 FRAMES_PER_DIR = 10000
+#: What a session folder holds before its session.json is written (a kill -9 at that moment
+#: leaves only these; the next run starts the session afresh).
+_PRE_SESSION = ("calibration", "rig.toml")
 
 
 class SessionError(RigError):
@@ -153,14 +164,19 @@ class Rig:
         except BaseException:
             projector.close()
             raise
-        if c.kind == "emulated":
-            camera = EmulatedCamera(c.scene, width=c.width, height=c.height,
-                                    saturation=c.saturation, frame_rate_hz=c.frame_rate_hz,
-                                    pace=c.pace, drop_rate=c.drop_rate, seed=c.seed)
-        else:
-            camera = GenICamCamera(c.cti, serial_number=c.serial_number, width=c.width,
-                                   height=c.height, pixel_format=c.pixel_format,
-                                   trigger_source=c.trigger_source)
+        try:
+            if c.kind == "emulated":
+                camera = EmulatedCamera(c.scene, width=c.width, height=c.height,
+                                        saturation=c.saturation, frame_rate_hz=c.frame_rate_hz,
+                                        pace=c.pace, drop_rate=c.drop_rate, seed=c.seed)
+            else:
+                camera = GenICamCamera(c.cti, serial_number=c.serial_number, width=c.width,
+                                       height=c.height, pixel_format=c.pixel_format,
+                                       trigger_source=c.trigger_source)
+        except BaseException:
+            projector.close()
+            turntable.close()
+            raise
         return cls(projector, turntable, camera)
 
     def connect(self, *, reopen: bool = False) -> None:
@@ -229,6 +245,104 @@ class Progress:
             self.stream.flush()
 
 
+# -- the frame writer --
+class _Aborted(Exception):
+    """The writer was told to stop while it waited for disk space."""
+
+
+class _Writer:
+    """One background thread that stores units (``Session._store_unit``) in order, from a queue
+    bounded to ``max_frames`` frames (a larger unit is taken alone). Its errors are raised in the
+    capturing thread by :meth:`check`, :meth:`put` and :meth:`close`."""
+
+    def __init__(self, store, *, max_frames: int = 32):
+        self.store = store
+        self.max_frames = int(max_frames)
+        self.cond = threading.Condition()
+        self.items: collections.deque = collections.deque()
+        self.queued = 0
+        self.error: BaseException | None = None
+        self.paused = False  # waiting for disk space
+        self.stop = threading.Event()
+        self._closing = False
+        self.thread = threading.Thread(target=self._run, name="rig-writer", daemon=True)
+        self.thread.start()
+
+    def check(self) -> None:
+        if self.error is not None:
+            err, self.error = self.error, None
+            raise err
+
+    def ready(self, n: int) -> bool:
+        """Room for ``n`` more frames and not paused for disk space."""
+        with self.cond:
+            return self.error is not None or (
+                not self.paused and (self.queued == 0 or self.queued + n <= self.max_frames))
+
+    def wait(self, n: int, timeout_s: float) -> bool:
+        with self.cond:
+            self.cond.wait_for(lambda: self.error is not None or (
+                not self.paused and (self.queued == 0 or self.queued + n <= self.max_frames)),
+                timeout_s)
+        self.check()
+        return self.ready(n)
+
+    def put(self, caps: list) -> None:
+        with self.cond:
+            self.check()
+            self.items.append(caps)
+            self.queued += len(caps)
+            self.cond.notify_all()
+
+    def set_paused(self, paused: bool) -> None:
+        with self.cond:
+            self.paused = paused
+            self.cond.notify_all()
+
+    def idle(self) -> bool:
+        with self.cond:
+            return self.queued == 0 or self.error is not None
+
+    def _run(self) -> None:
+        while True:
+            with self.cond:
+                self.cond.wait_for(lambda: self.items or self._closing or self.stop.is_set())
+                if self.stop.is_set() or not self.items:
+                    return
+                caps = self.items[0]
+            try:
+                self.store(caps)
+            except _Aborted:
+                return
+            except BaseException as exc:  # handed to the capturing thread
+                with self.cond:
+                    self.error = exc
+                    self.cond.notify_all()
+                return
+            with self.cond:
+                self.items.popleft()
+                self.queued -= len(caps)
+                self.cond.notify_all()
+
+    def close(self, *, drain: bool, timeout_s: float = 60.0) -> None:
+        """``drain``: store what is queued, then raise any error. Else (the session is stopping
+        on an error) store what is queued unless paused for disk space, within ``timeout_s``,
+        then stop after the current unit; what is left is not in the manifest, and a resume
+        takes it again."""
+        if not drain:
+            with self.cond:
+                self.cond.wait_for(lambda: self.queued == 0 or self.paused
+                                   or self.error is not None, timeout_s)
+        with self.cond:
+            self._closing = True
+            if not drain:
+                self.stop.set()
+            self.cond.notify_all()
+        self.thread.join()
+        if drain:
+            self.check()
+
+
 # -- the session --
 def _frame_relpath(i: int) -> str:
     return f"frames/{i // FRAMES_PER_DIR:04d}/{i:08d}.exr"
@@ -269,17 +383,31 @@ class Session:
         self._events = None
         self._dirs: set[str] = set()
         self.session_id = ""
+        self._writer: _Writer | None = None
+        self._out_lock = threading.RLock()
+        self._runfile: RunFile | None = None
+        self._estopping = False
+        #: Frames queued for the writer at most (about 40 MB at 640 x 480).
+        self.max_queued_frames = 32
 
     # -- folder --
     def _say(self, msg: str) -> None:
-        self.stream.write(msg + "\n")
-        self.stream.flush()
+        with self._out_lock:
+            self.stream.write(msg + "\n")
+            self.stream.flush()
 
     def _log(self, kind: str, **fields) -> None:
-        if self._events is not None:
-            rec = {"t": round(time.time(), 6), "event": kind, **fields}
-            self._events.write(json.dumps(rec) + "\n")
-            self._events.flush()
+        """One line in events.jsonl. A diagnostic: a full disk (or any write error) must not
+        stop the session, so it loses the line instead."""
+        if self._events is None:
+            return
+        rec = {"t": round(time.time(), 6), "event": kind, **fields}
+        with self._out_lock:
+            try:
+                self._events.write(json.dumps(rec) + "\n")
+                self._events.flush()
+            except (OSError, ValueError, RuntimeError):
+                pass
 
     def _identity(self) -> str:
         return hashlib.sha256(self.cfg.plan_identity().encode()).hexdigest()
@@ -298,12 +426,24 @@ class Session:
                                    f"from the one {f} was started with (see {f}/rig.toml)")
             self.session_id = meta["session_id"]
         else:
-            if f.exists() and any(f.iterdir()):
-                raise SessionError(f"{f} exists, is not empty and holds no session")
-            f.mkdir(parents=True, exist_ok=True)
+            if f.exists() and not f.is_dir():
+                raise SessionError(f"{f} is a file, not a session folder")
+            if f.exists():
+                left = [p.name for p in f.iterdir()
+                        if p.name not in _PRE_SESSION
+                        and not p.name.startswith((".rig.toml.", ".session.json."))]
+                if left:
+                    raise SessionError(f"{f} exists, is not empty and holds no session")
+            try:
+                f.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise SessionError(f"cannot create the session folder {f}: "
+                                   f"{exc.strerror or exc}") from None
             self.session_id = uuid.uuid4().hex[:12]
             calib = f / "calibration"
-            calib.mkdir(exist_ok=True)
+            if calib.exists():  # left by a run killed before session.json
+                shutil.rmtree(calib)
+            calib.mkdir()
             for src in self.cfg.session.calibration:
                 try:
                     shutil.copy2(src, calib / Path(src).name)
@@ -348,15 +488,22 @@ class Session:
         if self.rig is None:
             try:
                 self.rig = Rig.from_config(self.cfg)
+            except FileNotFoundError as exc:
+                # A port or scene path that does not exist at the start is a configuration
+                # error, not a fault to retry (a port that vanishes later is retried).
+                raise SessionError(f"cannot open the devices: {exc}") from None
             except OSError as exc:
                 raise DeviceError(f"cannot open the devices: {exc}") from exc
             self.rig.connect()
         else:
             try:
-                self.rig.connect(reopen=self._had_connection)
+                # After any failure (even one during the very first connect) the links may be
+                # dead: reopen them.
+                self.rig.connect(reopen=self._had_connection or self.failures > 0)
             except OSError as exc:
                 raise DeviceError(f"cannot reopen the devices: {exc}") from exc
         self._had_connection = True
+        self._check_estop()  # connect()'s replies carry the latch: before any motion
         if not self.rig.turntable.homed:
             self.rig.turntable.home()
             self._log("homed")
@@ -364,6 +511,16 @@ class Session:
         self._angle_at = None
 
     _had_connection = False
+
+    def _check_estop(self, *, ask: bool = False) -> None:
+        """SessionError if the projector's e-stop is latched; ``ask`` pings it first (fresh)."""
+        p = self.rig.projector
+        if ask:
+            p.ping()  # a LaserSafetyError for ES is turned into the SessionError in _run_unit
+        if p.estop_latched:
+            self._log("estop", error="the projector reports its e-stop latched (ES)")
+            raise SessionError("the projector's emergency stop is latched; make the rig safe, "
+                               "run `rig estop --reset`, then resume")
 
     def _dark(self) -> None:
         p = self.rig.projector
@@ -388,24 +545,33 @@ class Session:
         angle = self.plan.angles[unit.angle_index]
         if self._angle_at != unit.angle_index:
             self._dark()  # no beam sweeping over the object while it turns
+            self._check_estop(ask=True)  # never turn the table while the e-stop is latched
             rig.turntable.move_abs(angle)
             self._angle_at = unit.angle_index
         steps = rig.turntable.deg_to_steps(angle) % rig.turntable.steps_per_rev
-        if unit.kind == "dark":
-            self._dark()
-        else:
+        light = unit.kind == "light"
+        if light:
             self._light(self.plan.wavelengths[unit.wavelength_index])
-            x, y = self.plan.points[unit.point_index]
-            rig.projector.move(x, y)
-            if self.cfg.plan.settle_ms:
-                time.sleep(self.cfg.plan.settle_ms / 1000.0)
+            rig.projector.move(*self.plan.points[unit.point_index])
+        else:
+            self._dark()
+        # A bracket may be longer than the watchdog (settling and each exposure are at most half
+        # of it, see config): before each exposure, feed it once a quarter of it has passed
+        # without a command.
+        feed_s = self.cfg.projector.watchdog_ms / 4000.0
+        t_cmd = time.monotonic()
+        if light and self.cfg.plan.settle_ms:
+            time.sleep(self.cfg.plan.settle_ms / 1000.0)
         out = []
         for i in todo:
+            if light and time.monotonic() - t_cmd > feed_s:
+                rig.projector.ping()  # raises LaserSafetyError if the beam went off meanwhile
+                t_cmd = time.monotonic()
             spec = self.plan.spec(i)
             t0 = time.time()
             frame = rig.camera.grab(spec.exposure_ms, self.cfg.camera.fetch_timeout_s)
             out.append((spec, frame, t0, time.time(), steps))
-        if unit.kind == "light":
+        if light:
             rig.projector.ping()  # raises LaserSafetyError if the beam went off meanwhile
         return out
 
@@ -428,6 +594,7 @@ class Session:
     def _run_unit(self, unit: Unit, todo: list[int]) -> list:
         while True:
             try:
+                self._wait_for_writer(len(todo))
                 if not self._connected:
                     self._connect()
                     if self.failures:
@@ -443,17 +610,53 @@ class Session:
                                        "safe, run `rig estop --reset`, then resume") from exc
                 self._fault(exc)
             except (DeviceError, CameraError) as exc:
+                if self.rig is not None and self.rig.projector.estop_latched:
+                    self._check_estop()
                 self._fault(exc)
+
+    def _wait_for_writer(self, n: int) -> None:
+        """Wait until the writer has room for ``n`` frames and is not paused for disk space. While
+        it is paused the laser is switched off (and the rig re-checked afterwards); a wait longer
+        than a quarter of the watchdog also switches it off."""
+        w = self._writer
+        if w is None:
+            return
+        slice_s = min(0.05, self.cfg.projector.watchdog_ms / 4000.0)
+        long_s = self.cfg.projector.watchdog_ms / 4000.0
+        t0 = time.monotonic()
+        safe = False
+        while not w.wait(n, slice_s):
+            if self.rig is None:
+                continue
+            if w.paused:
+                self._connected = False  # re-establish the laser state after the pause
+            if not safe and (w.paused or time.monotonic() - t0 >= long_s):
+                safe = True
+                if not self.rig.projector.make_safe():
+                    self._connected = False
+
+    def _drain_writer(self) -> None:
+        """Wait until every queued unit is stored (pauses for disk space included)."""
+        w = self._writer
+        while not w.idle():
+            with w.cond:
+                w.cond.wait(0.05)
+        w.check()
 
     # -- storage --
     def _need_bytes(self) -> float:
         return self.cfg.session.min_free_mb * 1e6
 
     def _pause(self, why: str, frame_index: int) -> None:
+        """In the writer thread: wait for disk space. The capturing thread sees ``paused``, stops
+        taking frames and switches the laser off (:meth:`_wait_for_writer`)."""
         self.stats["pauses"] += 1
-        if self.rig is not None:
+        w = self._writer
+        if w is not None:
+            w.set_paused(True)
+        elif self.rig is not None:
             self.rig.projector.make_safe()
-        self._connected = False  # re-establish the laser state after the pause
+            self._connected = False
         free = self.disk_free()
         self._log("pause", reason=why, free_bytes=int(free), frame=frame_index)
         self._say(f"\nrig capture: PAUSED, disk full ({why}): {free / 1e6:.0f} MB free in "
@@ -461,12 +664,16 @@ class Session:
                   f"and nothing was lost; frame {frame_index} is written as soon as there is room "
                   f"(checking every {self.cfg.session.pause_poll_s:g} s). Free space, or press "
                   f"Ctrl-C and continue later with --resume.")
+        stop = w.stop if w is not None else threading.Event()
         while True:
-            time.sleep(self.cfg.session.pause_poll_s)
+            if stop.wait(self.cfg.session.pause_poll_s):
+                raise _Aborted()
             if self.disk_free() >= self._need_bytes():
                 break
         self._log("resume after pause", frame=frame_index)
         self._say("rig capture: disk space is back, continuing")
+        if w is not None:
+            w.set_paused(False)
 
     def _is_disk_full(self, exc: BaseException) -> bool:
         if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
@@ -476,10 +683,6 @@ class Session:
 
     def _record(self, spec, frame, t0: float, t1: float, steps: int):
         rel = _frame_relpath(spec.index)
-        d = os.path.dirname(rel)
-        if d not in self._dirs:
-            (self.folder / d).mkdir(parents=True, exist_ok=True)
-            self._dirs.add(d)
         data = frame.data
         sat_frac = float(np.count_nonzero(data >= frame.saturation)) / data.size
         angle_deg = steps * 360.0 / self.cfg.turntable.steps_per_rev
@@ -512,6 +715,9 @@ class Session:
                 self._pause("below session.min_free_mb", items[0][3]["i"])
                 continue
             try:
+                for d in {os.path.dirname(it[3]["file"]) for it in items} - self._dirs:
+                    (self.folder / d).mkdir(parents=True, exist_ok=True)  # may hit ENOSPC too
+                    self._dirs.add(d)
                 for path, data, attrs, _ in items:
                     self.write_frame(path, data, attrs, compression=self.cfg.session.compression,
                                      tmp_dir=self.folder / "tmp", fsync=fsync, fsync_dir=False)
@@ -529,41 +735,101 @@ class Session:
         self.stats["captured"] += len(items)
 
     # -- main --
+    # -- emergency stop from `rig estop` --
+    def _on_estop_signal(self, signum, frame) -> None:
+        """SIGUSR1 from ``rig estop``: send ESTOP now, then stop the session (EmergencyStop).
+
+        Runs in the main thread between two bytecodes, possibly in the middle of a command: the
+        ESTOP takes the next message id, the interrupted command's reply is skipped as stale, and
+        the device ignores any half line before the ``/`` of ESTOP.
+        """
+        if self._estopping:
+            return
+        self._estopping = True
+        confirmed = False
+        if self.rig is not None:
+            try:
+                self.rig.projector.emergency_stop()
+                confirmed = True
+            except Exception:  # never let a device error replace the stop
+                confirmed = False
+        raise EmergencyStop(confirmed)
+
+    def _arm_estop(self) -> bool:
+        """Write the run file and handle SIGUSR1 (main thread only: elsewhere `rig estop` reports
+        that the port is busy)."""
+        if threading.current_thread() is not threading.main_thread():
+            return False
+        rf = RunFile(self.cfg.projector.port)
+        self._old_usr1 = signal.signal(signal.SIGUSR1, self._on_estop_signal)
+        try:
+            rf.acquire({"session": str(self.folder.resolve()), "started_unix": time.time()})
+        except BlockingIOError:
+            signal.signal(signal.SIGUSR1, self._old_usr1)
+            other = find_capture(self.cfg.projector.port) or {}
+            raise SessionError(f"another rig capture (pid {other.get('pid', '?')}) is using the "
+                               f"projector {self.cfg.projector.port}") from None
+        except OSError as exc:
+            signal.signal(signal.SIGUSR1, self._old_usr1)
+            self._say(f"rig capture: warning: no control channel for `rig estop` ({exc})")
+            return False
+        self._runfile = rf
+        return True
+
+    def _disarm_estop(self) -> None:
+        if self._runfile is not None:
+            self._runfile.release()
+            self._runfile = None
+            signal.signal(signal.SIGUSR1, self._old_usr1)
+
     def run(self) -> dict:
         """Capture every frame not yet in the manifest. Returns a summary."""
         t_start = time.monotonic()
         self._prepare()
         try:
+            self._arm_estop()
             n = len(self.plan)
             before = int(self.done.sum())
             self._log("start", resume=self.resume, done=before, frames=n, pid=os.getpid())
             progress = Progress(n, before, self.stream) if self.show_progress else None
             if before == n:
                 self._say(f"rig capture: {self.folder} is complete ({n} frames)")
-            count = before
+            self._writer = _Writer(self._store_unit, max_frames=self.max_queued_frames)
+            ok = False
             try:
                 for unit in self.plan.units():
                     todo = [i for i in range(unit.start, unit.start + unit.count)
                             if not self.done[i]]
                     if not todo:
                         continue
-                    self._store_unit(self._run_unit(unit, todo))
-                    count += len(todo)
+                    self._writer.put(self._run_unit(unit, todo))
                     if progress is not None:
-                        progress.update(count)
+                        progress.update(before + self.stats["captured"])
+                if self.rig is not None:
+                    self.rig.projector.make_safe()  # laser off while the last frames are written
+                self._drain_writer()
+                ok = True
+            except EmergencyStop as exc:
+                self._log("estop", error="rig estop (SIGUSR1)", confirmed=exc.confirmed)
+                raise
             finally:
-                if progress is not None and count > before:
-                    progress.close()
-                if self.rig is not None and self._own_rig:
-                    self.rig.close()
-                elif self.rig is not None:
-                    self.rig.projector.make_safe()
+                try:
+                    if self.rig is not None and self._own_rig:
+                        self.rig.close()
+                    elif self.rig is not None:
+                        self.rig.projector.make_safe()
+                finally:
+                    self._writer.close(drain=ok)
+                    if progress is not None and self.stats["captured"]:
+                        progress.update(before + self.stats["captured"])
+                        progress.close()
             elapsed = time.monotonic() - t_start
             self._log("finish", captured=self.stats["captured"], elapsed_s=round(elapsed, 3))
             return {"frames": n, "done_before": before, **self.stats,
                     "elapsed_s": elapsed,
                     "fps": self.stats["captured"] / elapsed if elapsed > 0 else 0.0}
         finally:
+            self._disarm_estop()
             self._release()
 
 

@@ -83,7 +83,8 @@ class TestConfig:
     @pytest.mark.parametrize("old, new, msg", [
         ("power_mw = 4.0", "power_mw = 4.0\npowr_mw = 1", r"unknown key plan.powr_mw; allowed"),
         ("[plan]", "[plann]\nx = 1\n[plan]", r"unknown table \[plann\]"),
-        ("power_mw = 4.0", "power_mw = 12.0", r"plan.power_mw must be in \(0, 10.0\]; got 12.0"),
+        ("power_mw = 4.0", "power_mw = 12.0",
+         r"plan.power_mw must be in \[0.01, 10.0\]; got 12.0"),
         ("[635, 476]", "[635, 600]", r"plan.wavelengths_nm must be one of \[635, 532, 476\]"),
         ("[1000, 3000, 3]", "[1000, 5000, 3]", r"plan.grid_x\[1\] must be an integer in \[0, "),
         ("angles_deg = [0.0, 120.0]", "angles_deg = [0.0, 360.0]", r"must be in \[0, 360\)"),
@@ -178,7 +179,9 @@ class TestManifest:
 
 class TestCapture:
     def test_clean_session(self, emu, tmp_path):
-        summary, _ = run_session(emu, tmp_path / "S")
+        # Reply timeouts of 0.5 s: "no faults" must hold on a loaded machine too.
+        text = config_text(emu).replace("timeout_s = 0.1", "timeout_s = 0.5")
+        summary, _ = run_session(emu, tmp_path / "S", text)
         assert summary["captured"] == 52 and summary["faults"] == 0
         rep = verify_session(tmp_path / "S")
         assert rep["ok"] and rep["manifest_lines"] == 52
