@@ -105,12 +105,16 @@ class TestRoundTrip:
         # a distributed source is the sum of its impulses
         E2 = E[0:1] + E[1:2]
         torch.testing.assert_close(sim.response(E2)[0], out[0] + out[1], rtol=1e-6, atol=1e-14)
-        # energy: what leaves through the texels is near what leaves the voxel surface
-        c = 0
-        q = sim.sources(c)[:, sim.texel_index([a["hit_texel"].tolist()])] * a["flux"]
-        eb = sim.solver(c).energy_balance(q, sim.solver(c).solve(q))
-        texel_power = float((out[0, 0].double().numpy() * ds.atlas.area_mm2).sum())
-        assert texel_power == pytest.approx(float(eb["exitant"][0]), rel=0.15)
+        # energy, under a smooth illumination (all texels lit alike, so the texel quadrature
+        # resolves the exitance): what leaves through the texels is what leaves the voxel
+        # surface, on a curved (staircased) surface
+        Eu = np.where(ds.atlas.mask, 1e-3, 0.0)[None]
+        Eu = np.concatenate([Eu, 0 * Eu, 0 * Eu])
+        uni = sim.response(Eu)[0]
+        q = sim.sources(0) @ Eu[0].reshape(-1)[sim.valid]
+        eb = sim.solver(0).energy_balance(q, sim.solver(0).solve(q))
+        texel_power = float((uni * ds.atlas.area_mm2).sum())
+        assert texel_power == pytest.approx(float(eb["exitant"][0]), rel=0.05)
         assert eb["relative_error"][0] < 1e-6
 
 

@@ -267,8 +267,11 @@ class TestSurfaceAgainstExact:
         ring = top & (r >= 2.0) & (r < 5.0)
         exact = robin_halfspace_exitance(r[ring], SA, SS, sim.solver(0).A)
         assert _rel_l2(R[ring], exact) < 0.05
-        # all power that leaves through the texels: close to the voxel surface's exitant power
-        q = sim.sources(0)[:, sim.texel_index([hit])]
+        # power: under a smooth illumination (every texel lit alike, so the texel quadrature
+        # resolves the exitance) what leaves through the texels is what leaves the voxel surface
+        E = np.where(atlas.mask, 1e-3, 0.0)[None]
+        out = sim.response(E)[0]
+        q = sim.sources(0) @ E.reshape(-1)[sim.valid]
         eb = sim.solver(0).energy_balance(q, sim.solver(0).solve(q))
-        assert float((R * atlas.area_mm2).sum()) == pytest.approx(float(eb["exitant"][0]),
-                                                                   rel=0.1)
+        assert float((out * atlas.area_mm2).sum()) == pytest.approx(float(eb["exitant"][0]),
+                                                                     rel=0.03)

@@ -37,6 +37,7 @@ class SurfaceSimulator:
     Attributes:
         sigma_a, sigma_s_prime: ``(C, N)`` coefficients at the voxel centres [mm^-1].
         texel_sigma_a, texel_sigma_s_prime: ``(C, T)`` at the valid texels' surface points.
+        positions, normals: ``(T, 3)`` valid texels' surface points [mm] and triangle normals.
     """
 
     def __init__(self, grid: VoxelGrid, field: MaterialField, atlas, *,
@@ -52,7 +53,16 @@ class SurfaceSimulator:
             raise TorchSSSValueError("SurfaceSimulator(): atlas must have valid texels; got none")
         self.positions = np.asarray(atlas.position, np.float64).reshape(-1, 3)[self.valid]
         nrm = np.asarray(atlas.normal, np.float64).reshape(-1, 3)[self.valid]
-        self.normals = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+        nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+        # the physics uses each texel's triangle normal (exact on flat faces; on a fine curved
+        # mesh within a few degrees of the interpolated atlas normal, which on a coarse box
+        # tilts across whole faces), oriented like the atlas normal
+        fid = np.asarray(atlas.face_id).reshape(-1)[self.valid]
+        tri = np.asarray(atlas.vertices, np.float64)[np.asarray(atlas.faces)[fid]]
+        fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        fn = fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+        fn = np.where(np.sum(fn * nrm, axis=1, keepdims=True) < 0, -fn, fn)
+        self.normals = fn
         self.areas = np.asarray(atlas.area_mm2, np.float64).reshape(-1)[self.valid]
         self.sigma_a, self.sigma_s_prime = field(grid.centers)
         self.texel_sigma_a, self.texel_sigma_s_prime = field(self.positions)
