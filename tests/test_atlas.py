@@ -173,8 +173,27 @@ class TestBuildAtlas:
         want = np.bincount(a.face_chart, fa, a.n_charts)
         hit = per_chart > 0
         np.testing.assert_allclose(per_chart[hit], want[hit], rtol=1e-5)
-        lo, hi = a.info["area_chart_scale"]
-        assert 0.8 < lo <= hi < 1.25
+        lo, hi = a.info["area_border_scale"]
+        assert 0 < lo <= hi
+
+    def test_missing_area_goes_to_chart_borders(self):
+        # 12 x 12 mm box faces at 2 texels/mm hold 23 x 23 texel centres (529, not 576): the
+        # strip outside the outermost centres goes to the border texels, interior texels keep
+        # their 0.25 mm^2 footprint (so a peaked field integrates as before)
+        m = trimesh.creation.box(extents=(12.0, 12.0, 6.0))
+        a = build_atlas(m, 2.0)
+        assert a.area_mm2.sum(dtype=np.float64) == pytest.approx(576.0, rel=1e-6)
+        c = np.pad(a.chart_id, 1, constant_values=-1)
+        inner = a.mask & (c[:-2, 1:-1] == a.chart_id) & (c[2:, 1:-1] == a.chart_id) & (
+            c[1:-1, :-2] == a.chart_id) & (c[1:-1, 2:] == a.chart_id)
+        border = a.mask & ~inner
+        assert inner.sum() > 1000
+        np.testing.assert_allclose(a.area_mm2[inner], 0.25, rtol=1e-5)
+        assert (a.area_mm2[border] > 0.25).all()
+        for k in range(a.n_charts):
+            sel = a.chart_id == k
+            want = {529: 144.0, 276: 72.0}[int(sel.sum())]
+            assert a.area_mm2[sel].sum(dtype=np.float64) == pytest.approx(want, rel=1e-6)
 
     @pytest.mark.parametrize("tpm", [1e6, 2000.0])
     def test_size_refused_before_parametrizing(self, sphere, tpm, monkeypatch):

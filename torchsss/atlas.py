@@ -547,6 +547,39 @@ def _uv_conflicts(uv: np.ndarray, faces: np.ndarray, cand, H: int, W: int) -> tu
     return n_folds, n_texels
 
 
+def _chart_area_fix(face_id, mask, face_chart, ratio, a3):
+    """Per valid texel (row-major) its area in mm^2 such that each chart's texels sum to the
+    chart's 3D area: the raw area (footprint x the face's 3D/texel ratio), plus the chart's
+    deficit spread over its border texels in proportion to their raw area (uniformly over the
+    whole chart when the border alone would go negative).
+
+    Returns ``(texel_area (N,), scales (n_charts, 2))``: per chart the raw sum (0: no texel) and
+    the factor applied to its border texels."""
+    H, W = mask.shape
+    n_ch = int(face_chart.max()) + 1
+    chart = np.full((H + 2, W + 2), -1, np.int64)
+    chart[1:-1, 1:-1][mask] = face_chart[face_id[mask]]
+    c = chart[1:-1, 1:-1]
+    border = np.zeros((H, W), bool)
+    for di, dj in ((0, 1), (2, 1), (1, 0), (1, 2)):
+        border |= chart[di:di + H, dj:dj + W] != c
+    fid = face_id[mask]
+    tc = face_chart[fid]
+    raw = ratio[fid]
+    bd = border[mask]
+    got = np.bincount(tc, raw, n_ch)
+    got_b = np.bincount(tc[bd], raw[bd], n_ch)
+    want = np.bincount(face_chart, a3, n_ch)
+    deficit = want - got
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f_border = np.where(got_b > 0, 1.0 + deficit / got_b, np.nan)
+        f_all = np.where(got > 0, want / got, 1.0)
+    uniform = ~(f_border >= 0)  # no border texel, or a surplus larger than the border holds
+    area = np.where(bd, raw * np.where(uniform, f_all, f_border)[tc],
+                    raw * np.where(uniform, f_all, 1.0)[tc])
+    return area, np.stack([got, np.where(uniform, f_all, f_border)], 1)
+
+
 def build_atlas(mesh, texels_per_mm: float, padding: int = 2, *, resolution: int | None = None,
                 use_mesh_uv: bool = True, max_iterations: int | None = None,
                 method: str = "xatlas") -> Atlas:
@@ -678,19 +711,19 @@ def build_atlas(mesh, texels_per_mm: float, padding: int = 2, *, resolution: int
     e1, e2 = p2[:, 1] - p2[:, 0], p2[:, 2] - p2[:, 0]
     a2 = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
     ratio = np.where(a2 > 0, a3 / np.where(a2 > 0, a2, 1.0), 0.0)
-    # Texel centres sample each chart's interior; along chart borders the covered area is off by
-    # up to half a texel per border texel (-1.35% on a thin slab at 8 texels/mm with xatlas).
-    # Rescale each chart's texel areas so they sum to the chart's 3D area exactly.
-    n_ch = int(face_chart.max()) + 1
-    tex_chart = face_chart[fid]
-    raw = ratio[fid]
-    got = np.bincount(tex_chart, raw, n_ch)
-    want = np.bincount(face_chart, a3, n_ch)
-    scale = np.where(got > 0, want / np.where(got > 0, got, 1.0), 1.0)
-    texel_area = raw * scale[tex_chart]
-    hit = got > 0
-    info["area_chart_scale"] = ([round(float(scale[hit].min()), 6),
-                                 round(float(scale[hit].max()), 6)] if hit.any() else [1.0, 1.0])
+    # Texel centres sample each chart's interior: the strip between a chart's outermost texel
+    # centres and its edge (up to half a texel wide) belongs to no texel, so the sum came out
+    # low (-1.35% on a thin slab at 8 texels/mm with xatlas). Give each chart's missing area to
+    # its border texels (valid texels with a 4-neighbour outside the chart), in proportion to
+    # their area, so each chart sums to its 3D area exactly while interior texels keep their
+    # footprint (a peaked field integrates as before). Uniform over the chart if the border
+    # cannot absorb a surplus.
+    texel_area, scales = _chart_area_fix(face_id, mask, face_chart, ratio, a3)
+    hit = scales[:, 0] > 0
+    info["area_border_scale"] = ([round(float(scales[hit, 1].min()), 6),
+                                  round(float(scales[hit, 1].max()), 6)] if hit.any()
+                                 else [1.0, 1.0])
+    want = np.bincount(face_chart, a3, int(face_chart.max()) + 1)
     info["area_unrasterized_mm2"] = float(want[~hit].sum())  # charts that got no texel
 
     def full(vals, width, dtype, fill=0):
