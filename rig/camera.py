@@ -174,20 +174,23 @@ class EmulatedCamera(Camera):
         if dropped:
             time.sleep(timeout_s)
             raise CameraTimeout(f"camera: no frame within {timeout_s} s")
-        ready = time.monotonic()
-        if self.pace:
-            # Frames start no closer than 1 / frame_rate_hz on the sensor's clock (the time spent
-            # rendering here is the camera's readout, not a longer frame period).
+        if not self.pace:
+            data = self.render(state, exposure_ms)
+            self._last_frame_t = time.monotonic()
+        else:
+            # The frame is ready when its exposure ends, and no sooner than 1 / frame_rate_hz
+            # after the previous one (the sensor's clock). It is rendered while the exposure
+            # runs: the host's time spent emulating the sensor is not camera latency.
             ready = max(t_trig + exposure_ms / 1000.0,
                         self._last_frame_t + 1.0 / self.frame_rate_hz)
-            wait = ready - time.monotonic()
-            if wait > timeout_s:
+            if ready - time.monotonic() > timeout_s:
                 time.sleep(timeout_s)
                 raise CameraTimeout(f"camera: no frame within {timeout_s} s")
+            data = self.render(state, exposure_ms)
+            wait = ready - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
-        self._last_frame_t = max(ready, t_trig)
-        data = self.render(state, exposure_ms)
+            self._last_frame_t = ready
         return Frame(data, exposure_ms, time.time(), time.monotonic_ns(), self.saturation)
 
     def _albedo(self, angle_deg: float) -> np.ndarray:
