@@ -129,7 +129,7 @@ class ModelConfig:
 class OptimConfig:
     """Adam with linear warm-up and cosine decay to ``lr * lr_final_fraction`` (``[optim]``)."""
 
-    steps: int = 1500
+    steps: int = 400
     batch_size: int = 16
     lr: float = 0.03
     lr_maps_scale: float = 1.0
@@ -154,10 +154,10 @@ class RegularizationConfig:
     ``maps_prior`` pulls the log maps toward the initial material.
     """
 
-    maps_smoothness: float = 1.0
-    rho_smoothness: float = 1.0
-    kernel_smoothness: float = 1.0
-    residual_size: float = 0.01
+    maps_smoothness: float = 30.0
+    rho_smoothness: float = 10.0
+    kernel_smoothness: float = 10.0
+    residual_size: float = 0.1
     radial_smoothness: float = 1.0
     maps_prior: float = 0.0
 
