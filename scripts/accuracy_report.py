@@ -100,6 +100,7 @@ def plot(rows, path):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
 
     etas = sorted({r["eta"] for r in rows})
     gs = sorted({r["g"] for r in rows})
@@ -133,6 +134,9 @@ def plot(rows, path):
                     ax.plot(RADII, 100 * np.asarray(r[f"{m}_rel_err_r"]), styles[m],
                             color=colors[g], marker="o", ms=3, label=f"{m}, g={g:g}")
         ax.set_xscale("log")
+        # label exactly the sampled radii (log-axis minor labels overlap otherwise)
+        ax.set_xticks(RADII, [f"{x:g}" for x in RADII])
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.axhline(0, color="k", lw=0.6)
         ax.set_xlabel("r [transport mean free paths]")
         ax.set_ylabel("R_d(r) error [%]")
