@@ -49,6 +49,7 @@ __all__ = [
     "ExportResult",
     "export_onnx",
     "fold_constants",
+    "narrow_indices",
     "relative_error",
     "parity_inputs",
     "ort_session",
@@ -484,13 +485,64 @@ def fold_constants(model_proto):
     return nm, len(static_nodes)
 
 
+_INDEX_INPUT = {"Gather": 1, "GatherElements": 1, "ScatterElements": 1}
+
+
+def narrow_indices(model_proto):
+    """Store int64 index buffers of ``Gather``/``GatherElements``/``ScatterElements`` as int32.
+
+    torch writes every index as int64; onnxruntime takes int32 indices for these ops and reads
+    half the bytes. An int64 initializer is narrowed when all its values fit in int32 and every
+    use is the indices input of one of those ops, directly or through ``Expand``/``Reshape``
+    (whose outputs in turn are used only so).
+
+    Returns:
+        ``(ModelProto, number of initializers narrowed)`` (the proto is changed in place).
+    """
+    from onnx import TensorProto, numpy_helper
+
+    g = model_proto.graph
+    consumers: dict[str, list] = {}
+    for n in g.node:
+        for k, i in enumerate(n.input):
+            consumers.setdefault(i, []).append((n, k))
+    graph_out = {o.name for o in g.output}
+
+    def index_only(name: str, depth: int = 0) -> bool:
+        uses = consumers.get(name, [])
+        if not uses or name in graph_out or depth > 4:
+            return False
+        for n, k in uses:
+            if _INDEX_INPUT.get(n.op_type) == k:
+                continue
+            if n.op_type in ("Expand", "Reshape") and k == 0 and index_only(n.output[0],
+                                                                            depth + 1):
+                continue
+            return False
+        return True
+
+    count = 0
+    for i, t in enumerate(g.initializer):
+        if t.data_type != TensorProto.INT64 or not index_only(t.name):
+            continue
+        a = numpy_helper.to_array(t)
+        if a.size and (a.min() < -(2**31) or a.max() >= 2**31):
+            continue
+        g.initializer[i].CopyFrom(numpy_helper.from_array(a.astype(np.int32), t.name))
+        count += 1
+    if count:
+        # value_info entries of the narrowed tensors (and the Expand/Reshape outputs) are stale
+        del g.value_info[:]
+    return model_proto, count
+
+
 def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor | None = None,
                 texture_size=None, channels: int | None = None, wavelengths_nm=None,
                 mesh=None, atlas=None, mask=None, eta: float | None = None,
                 opset: int = DEFAULT_OPSET, tol: float = DEFAULT_TOL, n_random: int = 3,
                 n_impulses: int = 8, seed: int = 0,
-                exporter: str = "dynamo", fold: bool = True, metadata: dict | None = None,
-                threads: int | None = None) -> ExportResult:
+                exporter: str = "dynamo", fold: bool | None = None, freeze: bool = True,
+                metadata: dict | None = None, threads: int | None = None) -> ExportResult:
     """Export a transfer model to ``NAME.onnx`` + ``NAME.json``, verified in onnxruntime.
 
     The model must follow the transfer contract: ``forward(E)`` with ``E`` ``(B, C, H, W)``
@@ -517,8 +569,13 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
             batches of those sizes plus one batch-1 input, which exercises the dynamic batch axis.
         exporter: ``"dynamo"`` (``torch.export``; the default and the supported path) or
             ``"torchscript"`` (the legacy tracer, kept so its known failures can be tested).
+        freeze: when the model has a ``frozen()`` method (``HierarchicalTransfer``), export
+            ``model.frozen()`` (every parameter-derived weight evaluated once into buffers, see
+            ``torchsss.transfer.FrozenTransfer``) instead of the live forward; the parity check
+            still compares onnxruntime with the *live* model.
         fold: evaluate the input-independent part of the graph once (see
-            :func:`fold_constants`); the parity check runs on the folded graph.
+            :func:`fold_constants`); the parity check runs on the folded graph. Default
+            (``None``): fold unless the model was frozen (a frozen graph has nothing to fold).
         metadata: extra JSON-able entries for the sidecar (under ``"metadata"``).
         threads: onnxruntime intra-op threads for the check.
 
@@ -575,6 +632,13 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
         atlas_sha = sha256_file(atlas)
 
     m = copy.deepcopy(model).float().eval()
+    frozen = None
+    if freeze and callable(getattr(m, "frozen", None)):
+        with torch.no_grad():
+            frozen = m.frozen(torch.float32).eval()
+    if fold is None:
+        fold = frozen is None
+    graph_model = m if frozen is None else frozen
     # a batch of 2: with a batch-1 example torch.export may specialize the batch axis to 1
     x = (example_input.detach().float()[:1].expand(2, -1, -1, -1).clone()
          if example_input is not None
@@ -584,8 +648,17 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
     try:
         tmp_onnx = tmpdir / out.name
         t0 = time.perf_counter()
-        export_warnings = _export_graph(m, x, str(tmp_onnx), opset, exporter)
+        export_warnings = _export_graph(graph_model, x, str(tmp_onnx), opset, exporter)
         _check_single_file(tmpdir, out.name)
+        n_int32 = 0
+        if frozen is not None:
+            import onnx
+
+            proto, n_int32 = narrow_indices(onnx.load(str(tmp_onnx)))
+            if n_int32:
+                onnx.save(proto, str(tmp_onnx))
+                _check_single_file(tmpdir, out.name)
+            del proto
         n_folded = 0
         if fold:
             import onnx
@@ -603,11 +676,15 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
         per = {}
         worst, worst_l2 = 0.0, 0.0
         with torch.no_grad():
-            for name, inp in inputs.items():
-                ref = m(inp)
-                if tuple(ref.shape) != tuple(inp.shape):
-                    raise ExportError(f"{fn}(): model output must have the input's shape "
-                                      f"{tuple(inp.shape)}; got {tuple(ref.shape)}")
+            # the reference is the live model, once on all inputs (its forward re-derives
+            # every weight, so one call is much cheaper than one per input)
+            allin = torch.cat(list(inputs.values()))
+            refs = m(allin)
+            if tuple(refs.shape) != tuple(allin.shape):
+                raise ExportError(f"{fn}(): model output must have the input's shape "
+                                  f"{tuple(allin.shape)}; got {tuple(refs.shape)}")
+            refs = refs.split([int(v.shape[0]) for v in inputs.values()])
+            for (name, inp), ref in zip(inputs.items(), refs, strict=True):
                 got = run_onnx(sess, inp)
                 e_max, e_l2 = relative_error(got, ref)
                 per[name] = {"batch": int(inp.shape[0]), "max_rel_err": e_max,
@@ -651,6 +728,8 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
             "opset": opset,
             "exporter": exporter,
             "folded_nodes": n_folded,
+            "frozen": frozen is not None,
+            "int32_index_buffers": n_int32,
             "parity": {
                 "max_rel_err": worst,
                 "rel_l2_err": worst_l2,

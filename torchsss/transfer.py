@@ -62,6 +62,7 @@ __all__ = [
     "ModulationTexture",
     "LocalTransfer",
     "HierarchicalTransfer",
+    "FrozenTransfer",
     "dipole_footprint_rd",
     "build_transfer",
     "texel_geometry_from_atlas",
@@ -908,6 +909,12 @@ class HierarchicalTransfer(nn.Module):
         rho = self.modulation.rho()[channel]
         return far * rho + self.local.impulse_response(texel, channel)
 
+    def frozen(self, dtype: torch.dtype = torch.float32, *,
+               dense_limit: int = 2**25) -> FrozenTransfer:
+        """The inference form: every kernel, throughput and ``rho`` evaluated once into buffers
+        (see :class:`FrozenTransfer`); ``forward`` then only applies them to ``E``."""
+        return FrozenTransfer(self, dtype, dense_limit=dense_limit)
+
     def residual_parameters(self) -> list[nn.Parameter]:
         """The learned log-space corrections (zero == the physical model)."""
         ps = [
@@ -931,6 +938,146 @@ class HierarchicalTransfer(nn.Module):
             f"texture={H}x{W}, channels={self.channels}, "
             f"split_radius={self.split_radius_mm:g} mm"
         )
+
+
+class FrozenTransfer(nn.Module):
+    """Inference form of a :class:`HierarchicalTransfer`: the same map ``E -> B`` with every
+    parameter-derived quantity evaluated once, at construction, into buffers.
+
+    ``HierarchicalTransfer.forward`` re-derives the kernels, pair throughputs and ``rho`` from
+    the parameters (dipole prior times residuals) on every call; here they are constants, so
+    ``forward`` is a handful of gathers, multiplies and sums over fixed index tables -- the graph
+    :func:`torchsss.export.export_onnx` ships (no constant folding needed). All index tables
+    point into the flattened ``(B, C, H*W)`` input directly, so the valid texels are never
+    gathered first. With ``E`` flattened to ``(B, C, H*W)`` and ``N`` valid texels:
+
+    - local term: ``loc[c, t] = sum_j wL[c, j, t] E[c, iL[c, j, t]]``; for each texel its (at most
+      ``K``) kernel entries within the split radius, seam neighbours included, packed into ``K``
+      slots (padding: weight 0, the texel itself); one ``gather`` + multiply + sum over ``j``.
+    - global term: ``phi = Q E`` as the same padded gather form over each vertex's texel corners
+      (``(D, V)`` slots, weights the barycentric ones), ``M = T phi`` as a dense ``(C, V, V)``
+      matrix product when ``C V^2 <= dense_limit`` (else both directions of every pair through
+      ``index_select`` + ``scatter_add``, as the live model), ``far = rho P M`` as a gather of
+      the 3 corner vertices with weights ``rho * barycentric``.
+    - output: ``loc + far`` at the valid texels, 0 elsewhere, by one gather from ``(N + 1)``
+      values (the last one zero) to the grid.
+
+    Gathers are ``torch.gather`` (ONNX ``GatherElements``, which onnxruntime runs several times
+    faster than ``Gather`` with one-element blocks) over index buffers expanded to the batch.
+    It equals ``model(E)`` to float32 rounding (summation order differs). It holds no
+    parameters: refreeze after changing the model.
+
+    Args:
+        model: the live model.
+        dtype: floating dtype of the weights (float32 for export).
+        dense_limit: largest ``C * V^2`` for the dense ``T``.
+    """
+
+    def __init__(self, model: HierarchicalTransfer, dtype: torch.dtype = torch.float32, *,
+                 dense_limit: int = 2**25):
+        super().__init__()
+        if not isinstance(model, HierarchicalTransfer):
+            raise TorchSSSValueError(
+                f"FrozenTransfer(): model must be a HierarchicalTransfer; got "
+                f"{type(model).__name__}")
+        self.texture_size = tuple(model.texture_size)
+        self.channels = C = model.channels
+        H, W = self.texture_size
+        vi = model.valid_index
+        N = vi.numel()
+        self.register_buffer("valid_index", vi.clone())
+        with torch.no_grad():
+            self.eta = float(model.prior.eta())
+            loc, glob = model.local, model.global_
+            Wk = loc.weights()  # (C, N, k^2), zero off the near entries
+            T = glob.values()  # (C, P)
+            rho = model.modulation.rho()  # (C, N)
+            dev = vi.device
+            # local: near entries packed into K slots per texel (slot order kept)
+            near = loc.near
+            K = max(int(near.sum(1).max()), 1)
+            order = torch.argsort((~near).to(torch.int8), dim=1, stable=True)[:, :K]  # (N, K)
+            sel = torch.gather(near, 1, order)
+            src = torch.gather(loc.table.clamp(min=0), 1, order)
+            self_t = torch.arange(N, device=dev)[:, None].expand(N, K)
+            src = torch.where(sel, src, self_t)
+            wl = torch.gather(Wk, 2, order[None].expand(C, N, K))
+            wl = torch.where(sel[None], wl, torch.zeros_like(wl))
+            self.register_buffer("local_index", vi[src].t().reshape(1, 1, K * N).expand(
+                1, C, K * N).contiguous())
+            self.register_buffer("local_weight", wl.transpose(1, 2).contiguous().to(dtype))
+            # Q: per vertex, the texel corners that map to it (barycentric weight > 0), packed
+            tv, tw = glob.texel_vertices, glob.texel_weights
+            V = glob.n_vertices
+            keep = (tw > 0).reshape(-1)
+            cv = tv.reshape(-1)[keep]
+            ct = torch.arange(N, device=dev).repeat_interleave(3)[keep]
+            cw = tw.reshape(-1)[keep]
+            o = torch.argsort(cv, stable=True)
+            cv, ct, cw = cv[o], ct[o], cw[o]
+            cnt = torch.bincount(cv, minlength=V)
+            D = max(int(cnt.max()) if cnt.numel() else 1, 1)
+            first = torch.cumsum(cnt, 0) - cnt
+            slot = torch.arange(cv.numel(), device=dev) - first[cv]
+            qi = torch.zeros(D, V, dtype=torch.long, device=dev)
+            qw = torch.zeros(D, V, dtype=Wk.dtype, device=dev)
+            qi[slot, cv] = vi[ct]
+            qw[slot, cv] = cw
+            self.register_buffer("q_index", qi.reshape(1, 1, D * V).expand(1, C, D * V)
+                                 .contiguous())
+            self.register_buffer("q_weight", qw.to(dtype))
+            # T: dense (C, V, V), symmetric, or the directed edge list
+            self.dense = C * V * V <= dense_limit
+            if self.dense:
+                Td = T.new_zeros(C, V * V)
+                e = glob.edge_dst * V + glob.edge_src
+                Td.index_put_((torch.arange(C, device=dev)[:, None], e[None]),
+                              T.index_select(1, glob.edge_pair))
+                self.register_buffer("T", Td.reshape(C, V, V).transpose(1, 2).contiguous()
+                                     .to(dtype))
+            else:
+                self.register_buffer("edge_src", glob.edge_src.clone())
+                self.register_buffer("edge_dst", glob.edge_dst.clone())
+                self.register_buffer("edge_T", T.index_select(1, glob.edge_pair).to(dtype))
+            # P with rho: far[c, t] = sum_i rho[c, t] tw[t, i] M[c, tv[t, i]]
+            self.register_buffer("p_index", tv.t().reshape(1, 1, 3 * N).expand(1, C, 3 * N)
+                                 .contiguous())
+            self.register_buffer("p_weight", (rho[:, None, :] * tw.t()[None]).to(dtype))
+            # output: grid texel -> position in (N + 1) values, the last one zero
+            gi = torch.full((H * W,), N, dtype=torch.long, device=dev)
+            gi[vi] = torch.arange(N, device=dev)
+            self.register_buffer("grid_index", gi.reshape(1, 1, -1).expand(1, C, -1)
+                                 .contiguous())
+        self.n_texels, self.n_vertices, self.slots, self.vertex_slots = N, V, K, D
+
+    @staticmethod
+    def _gather(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        return torch.gather(x, 2, index.expand(x.shape[0], -1, -1))
+
+    def forward(self, E: torch.Tensor) -> torch.Tensor:
+        _check_texture("FrozenTransfer.forward", E, self.channels, self.texture_size)
+        B, C, H, W = E.shape
+        N, V = self.n_texels, self.n_vertices
+        x = E.flatten(2)
+        loc = (self._gather(x, self.local_index).reshape(B, C, self.slots, N)
+               * self.local_weight).sum(2)
+        phi = (self._gather(x, self.q_index).reshape(B, C, self.vertex_slots, V)
+               * self.q_weight).sum(2)
+        if self.dense:
+            M = torch.matmul(phi.unsqueeze(2), self.T).squeeze(2)  # (B, C, V)
+        else:
+            contrib = phi.index_select(2, self.edge_src) * self.edge_T
+            dst = self.edge_dst.reshape(1, 1, -1).expand(B, C, -1)
+            M = phi.new_zeros(B, C, V).scatter_add(2, dst, contrib)
+        far = (self._gather(M, self.p_index).reshape(B, C, 3, N) * self.p_weight).sum(2)
+        y = F.pad(loc + far, (0, 1))
+        return self._gather(y, self.grid_index).reshape(B, C, H, W)
+
+    def extra_repr(self) -> str:
+        H, W = self.texture_size
+        return (f"texture={H}x{W}, channels={self.channels}, texels={self.n_texels}, "
+                f"local_slots={self.slots}, vertices={self.n_vertices}, "
+                f"vertex_slots={self.vertex_slots}, dense_T={self.dense}")
 
 
 # -- construction from an atlas ------------------------------------------------------------------
