@@ -353,3 +353,53 @@ class TestSidecar:
     def test_missing_sidecar(self, tmp_path):
         with pytest.raises(ValueError, match=r"read_sidecar\(\): path must have a sidecar"):
             read_sidecar(tmp_path / "none.onnx")
+
+
+class TestFrozenExport:
+    """A HierarchicalTransfer is exported in its frozen form, checked against the live model."""
+
+    @staticmethod
+    def _model():
+        from test_transfer import make_model, plane_geometry
+
+        return make_model(plane_geometry(H=6, W=8, k=5, two_charts=True), split=1.01)
+
+    def test_exports_frozen_graph_matching_live_model(self, tmp_path):
+        import onnx
+
+        model = self._model()
+        res = export_onnx(model, tmp_path / "h.onnx")
+        sc = res.sidecar
+        assert sc["frozen"] is True and sc["folded_nodes"] == 0
+        assert sc["int32_index_buffers"] > 0 and res.max_rel_err <= 1e-5
+        proto = onnx.load(str(res.onnx_path))
+        ops = {n.op_type for n in proto.graph.node}
+        assert not ops & {"Exp", "Log", "Sqrt", "ScatterElements", "Slice"}, ops
+        assert "If" in ops  # batch-1 path reads the index buffers without an Expand copy
+        assert any(t.data_type == onnx.TensorProto.INT32 for t in proto.graph.initializer)
+        sess = ort_session(res.onnx_path)
+        for B in (1, 4):
+            E = torch.rand(B, 2, *model.texture_size, dtype=torch.float64)
+            with torch.no_grad():
+                ref = model(E)
+            e_max, _ = relative_error(run_onnx(sess, E.float()), ref)
+            assert e_max < 2e-6, (B, e_max)
+
+    def test_broken_frozen_form_is_caught(self, tmp_path):
+        model = self._model()
+        good = model.frozen
+
+        def broken(dtype=torch.float32, **kw):
+            f = good(dtype, **kw)
+            with torch.no_grad():
+                f.local_weight0.mul_(1.01)
+            return f
+
+        model.frozen = broken
+        with pytest.raises(ParityError, match=r"must match torch"):
+            export_onnx(model, tmp_path / "b.onnx")
+        assert list(tmp_path.iterdir()) == []
+
+    def test_live_export_still_available(self, tmp_path):
+        res = export_onnx(self._model(), tmp_path / "l.onnx", freeze=False)
+        assert res.sidecar["frozen"] is False and res.sidecar["folded_nodes"] > 0

@@ -50,6 +50,7 @@ __all__ = [
     "export_onnx",
     "fold_constants",
     "narrow_indices",
+    "bypass_batch_expand",
     "relative_error",
     "parity_inputs",
     "ort_session",
@@ -536,6 +537,63 @@ def narrow_indices(model_proto):
     return model_proto, count
 
 
+def bypass_batch_expand(model_proto):
+    """Skip the per-call copy of index buffers broadcast to the batch when the batch is 1.
+
+    ``torch.gather`` over a fixed index buffer exports as ``GatherElements(x,
+    Expand(index, shape))``: onnxruntime then copies the whole buffer on every call (for the
+    frozen transfer model at 1024^2 about a third of the run time). Each such pair whose index
+    is an initializer becomes ``If(batch == 1, GatherElements(x, index),
+    GatherElements(x, Expand(index, shape)))`` -- the same values, with no copy in the common
+    single-frame case.
+
+    Returns:
+        ``(ModelProto, number of gathers rewritten)`` (the proto is changed in place).
+    """
+    from onnx import TensorProto, helper
+
+    g = model_proto.graph
+    inits = {t.name for t in g.initializer}
+    consumers: dict[str, list] = {}
+    for n in g.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    producer = {o: n for n in g.node for o in n.output}
+    x_in = g.input[0].name
+    pre = [helper.make_node("Shape", [x_in], ["_bx_shape"], start=0, end=1),
+           helper.make_node("Constant", [], ["_bx_one"],
+                            value=helper.make_tensor("_bx_one_v", TensorProto.INT64, [1], [1])),
+           helper.make_node("Equal", ["_bx_shape", "_bx_one"], ["_bx_eq"]),
+           helper.make_node("Squeeze", ["_bx_eq"], ["_bx_cond"])]
+    new_nodes, moved = [], set()
+    for n in g.node:
+        ex = producer.get(n.input[1]) if n.op_type == "GatherElements" else None
+        if (ex is None or ex.op_type != "Expand" or ex.input[0] not in inits
+                or len(consumers.get(ex.output[0], [])) != 1):
+            new_nodes.append(n)
+            continue
+        out = n.output[0]
+        attrs = list(n.attribute)
+        g1 = helper.make_graph([helper.make_node("GatherElements", [n.input[0], ex.input[0]],
+                                                 [out + "_b1"])], f"{n.name}_b1", [],
+                               [helper.make_empty_tensor_value_info(out + "_b1")])
+        g1.node[0].attribute.extend(attrs)
+        gn = helper.make_graph([helper.make_node("GatherElements", [n.input[0], ex.output[0]],
+                                                 [out + "_bn"])], f"{n.name}_bn", [],
+                               [helper.make_empty_tensor_value_info(out + "_bn")])
+        gn.node[0].attribute.extend(attrs)
+        # the Expand moves into the else branch (it reads outer-scope names)
+        gn.node.insert(0, ex)
+        new_nodes.append(helper.make_node("If", ["_bx_cond"], [out], then_branch=g1,
+                                          else_branch=gn, name=f"{n.name}_if"))
+        moved.add(ex.output[0])
+    if moved:
+        keep = [n for n in new_nodes if not (n.op_type == "Expand" and n.output[0] in moved)]
+        del g.node[:]
+        g.node.extend(pre + keep)
+    return model_proto, len(moved)
+
+
 def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor | None = None,
                 texture_size=None, channels: int | None = None, wavelengths_nm=None,
                 mesh=None, atlas=None, mask=None, eta: float | None = None,
@@ -655,7 +713,8 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
             import onnx
 
             proto, n_int32 = narrow_indices(onnx.load(str(tmp_onnx)))
-            if n_int32:
+            proto, n_bypass = bypass_batch_expand(proto)
+            if n_int32 or n_bypass:
                 onnx.save(proto, str(tmp_onnx))
                 _check_single_file(tmpdir, out.name)
             del proto
