@@ -474,6 +474,10 @@ def fold_constants(model_proto):
                                     providers=["CPUExecutionProvider"])
         vals = sess.run(need, {})
     used = {i for n in dynamic_nodes for i in n.input} | {o.name for o in g.output}
+    for n in dynamic_nodes:  # names read inside subgraphs (If branches) stay too
+        for a in n.attribute:
+            for sg in ([a.g] if a.type == onnx.AttributeProto.GRAPH else list(a.graphs)):
+                used.update(i for sn in sg.node for i in sn.input)
     inits = [t for t in g.initializer if t.name in used]
     inits += [numpy_helper.from_array(np.asarray(v), name) for name, v in zip(need, vals,
                                                                                strict=True)]
@@ -694,8 +698,8 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
     if freeze and callable(getattr(m, "frozen", None)):
         with torch.no_grad():
             frozen = m.frozen(torch.float32).eval()
-    if fold is None:
-        fold = frozen is None
+    if fold is None or frozen is not None:
+        fold = frozen is None  # a frozen graph has nothing to fold
     graph_model = m if frozen is None else frozen
     # a batch of 2: with a batch-1 example torch.export may specialize the batch axis to 1
     x = (example_input.detach().float()[:1].expand(2, -1, -1, -1).clone()
@@ -735,14 +739,18 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
         per = {}
         worst, worst_l2 = 0.0, 0.0
         with torch.no_grad():
-            # the reference is the live model, once on all inputs (its forward re-derives
-            # every weight, so one call is much cheaper than one per input)
-            allin = torch.cat(list(inputs.values()))
-            refs = m(allin)
-            if tuple(refs.shape) != tuple(allin.shape):
-                raise ExportError(f"{fn}(): model output must have the input's shape "
-                                  f"{tuple(allin.shape)}; got {tuple(refs.shape)}")
-            refs = refs.split([int(v.shape[0]) for v in inputs.values()])
+            # the reference is the model as given; a frozen one's live forward re-derives
+            # every weight per call and is batch-independent, so it runs once on all inputs
+            groups = ([torch.cat(list(inputs.values()))] if frozen is not None
+                      else list(inputs.values()))
+            refs = []
+            for grp in groups:
+                r = m(grp)
+                if tuple(r.shape) != tuple(grp.shape):
+                    raise ExportError(f"{fn}(): model output must have the input's shape "
+                                      f"{tuple(grp.shape)}; got {tuple(r.shape)}")
+                refs.append(r)
+            refs = torch.cat(refs).split([int(v.shape[0]) for v in inputs.values()])
             for (name, inp), ref in zip(inputs.items(), refs, strict=True):
                 got = run_onnx(sess, inp)
                 e_max, e_l2 = relative_error(got, ref)
