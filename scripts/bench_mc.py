@@ -37,9 +37,10 @@ CASES = {
 MCML_PHOTONS_PER_S = 104_600
 
 
-def run(case, photons, compiled, dtype, device):
+def run(case, photons, compiled, dtype, device, events_per_call=None, pool_size=None):
     albedo, g, eta = CASES[case]
-    kw = dict(seed=1, compile=compiled, dtype=dtype, device=device)
+    kw = dict(seed=1, compile=compiled, dtype=dtype, device=device,
+              events_per_call=events_per_call, pool_size=pool_size)
     t = time.perf_counter()
     mc.simulate_halfspace(1 - albedo, albedo, g, eta, 20_000, **kw)  # warm-up (compiles)
     warm = time.perf_counter() - t
@@ -63,6 +64,9 @@ def main(argv=None):
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--cases", default="hard,easy,mcml")
     ap.add_argument("--modes", default="eager64,eager32,compiled64,compiled32")
+    ap.add_argument("--events-per-call", type=int, default=None,
+                    help="events per slot per kernel call (default: the library's)")
+    ap.add_argument("--pool-size", type=int, default=None, help="photon slots (default 65536)")
     ap.add_argument("--json", default=None, help="also write the rows to this file")
     a = ap.parse_args(argv)
     if a.threads:
@@ -76,7 +80,7 @@ def main(argv=None):
     for case in a.cases.split(","):
         for mode in a.modes.split(","):
             comp, dt = modes[mode]
-            row = run(case, a.photons, comp, dt, a.device)
+            row = run(case, a.photons, comp, dt, a.device, a.events_per_call, a.pool_size)
             rows.append(row)
             print(f"{case:5} {mode:11} {row['photons_per_s']:10.0f} {row['events_per_s']:10.3g} "
                   f"{row['events_per_photon']:9.1f} {row['seconds']:7.2f} "

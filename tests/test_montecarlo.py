@@ -234,3 +234,11 @@ def test_compiled_kernel_h_function():
     assert r.energy_balance == pytest.approx(1.0, abs=1e-12)
     s = mc.simulate_slab(1.0, 9.0, 0.75, 1.0, 0.2, 100_000, seed=9, compile=True)
     assert abs(zscore(s.T_total, 0.66096, s.T_total_stderr, 0.5e-5)) < Z_MAX
+
+
+def test_events_per_call_relaunch():
+    # several events per call with in-call relaunches (eager, small pool): same physics
+    r = mc.simulate_halfspace(0.1, 0.9, 0.0, 1.0, 40_000, seed=31, pool_size=512,
+                              events_per_call=3)
+    assert abs(zscore(r.R_total, exact_reflectance(0.9, 1.0), r.R_total_stderr)) < Z_MAX
+    assert r.energy_balance == pytest.approx(1.0, abs=1e-12)

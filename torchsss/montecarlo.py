@@ -18,13 +18,15 @@ Photon transport as in MCML (Wang, Jacques and Zheng 1995), vectorized over phot
 The exponential free path is memoryless, so a photon reflected at a boundary draws a fresh free
 path instead of carrying MCML's remaining step; both give the same distribution of paths.
 
-Implementation: a fixed pool of photon slots (``pool_size``) runs in lockstep, one event per slot
-per iteration. A slot whose photon died (escaped or lost the roulette) launches its next photon at
-the start of the following iteration, until its quota is used, so the pool stays full without
+Implementation: a fixed pool of photon slots (``pool_size``) runs in lockstep, ``events_per_call``
+events per slot per kernel call. A slot whose photon died (escaped or lost the roulette) launches
+its next photon at the next event step, until its quota is used, so the pool stays full without
 compaction; when fewer than half the slots still have work, the pool is compacted. Memory is
-bounded by the pool (about 100 bytes per slot) whatever the photon count. Random numbers are drawn
-in bulk (four uniforms per slot per iteration) from a seeded ``torch.Generator`` on the device of
-the run, so a run is reproducible on one device. Slots are assigned round-robin to ``n_batches``
+bounded by the pool (about 100 bytes per slot) whatever the photon count. Eager runs draw their
+uniforms in bulk (four per slot per event) with ``torch.rand`` from a seeded ``torch.Generator`` on
+the device of the run; compiled runs draw two int32 keys per call from that generator and hash
+(slot, draw) counters into 24-bit uniforms inside the fused kernel. Either way a run is
+reproducible on one device. Slots are assigned round-robin to ``n_batches``
 independent batches; every tally is accumulated per batch in float64 and its standard error is
 the spread of the batch means.
 
@@ -234,34 +236,54 @@ def _edges(fn: str, name: str, e) -> np.ndarray:
 # The transport kernel: k events for every slot, as one function of tensors (torch.compile-able)
 
 
-def _make_kernel(slab: bool, use_hg: bool, matched: bool, k: int):
+def _hash32(h):
+    # "lowbias32" integer hash (C. Wellons, hash-prospector) on int32 with wrap-around products;
+    # the arithmetic right shifts are masked to logical ones
+    h = h ^ ((h >> 16) & 0xFFFF)
+    h = h * 0x7FEB352D
+    h = h ^ ((h >> 15) & 0x1FFFF)
+    h = h * -2073254261  # 0x846CA68B as a signed int32
+    return h ^ ((h >> 16) & 0xFFFF)
+
+
+def _hashed_uniforms(key, n: int, k: int, dtype):
+    """``(k, 4, n)`` uniforms in [0, 1) (24 bits) from a counter-based hash of (slot, draw) keyed
+    by the two int32 of ``key`` (drawn per call from the run's generator): four integer hashes per
+    number, fused into the compiled kernel instead of a bulk ``torch.rand`` through memory."""
+    c = torch.arange(4 * k * n, dtype=torch.int32, device=key.device).view(k, 4, n)
+    h = _hash32(_hash32(c + key[0]) ^ key[1])
+    return ((h >> 8) & 0xFFFFFF).to(dtype) * (1.0 / (1 << 24))
+
+
+def _make_kernel(slab: bool, use_hg: bool, matched: bool, k: int, hashed: bool = False):
     """Build the per-call kernel for one static configuration.
 
     ``prm`` is a float64 tensor of the run's constants (see ``_params``), passed as a tensor so a
-    compiled kernel is reused across materials. Returns the new state and, per slot, the record
-    of an escape during the call (a photon escapes at most once: it is dead afterwards).
+    compiled kernel is reused across materials. An empty slot with quota left launches its next
+    photon at the start of every event step, so no slot waits for the next call. Returns the new
+    state and ``(k, slots)`` records of the escapes at each step (``ew > 0`` marks one).
     """
 
     def kernel(x, y, z, ux, uy, uz, w, order, left, absw, roul, U, prm):
+        if hashed:
+            U = _hashed_uniforms(U, x.shape[0], k, x.dtype)
         inv_mu_t, albedo, one_m_alb, g, g2, eta, d, ux0, uz0, w_th, chance = prm.unbind(0)
-        # launch: an empty slot with quota left starts a photon at the origin, weight 1
-        launch = (w == 0) & (left > 0)
         zero = torch.zeros_like(x)
-        x = torch.where(launch, zero, x)
-        y = torch.where(launch, zero, y)
-        z = torch.where(launch, zero, z)
-        ux = torch.where(launch, ux0.to(x.dtype), ux)
-        uy = torch.where(launch, zero, uy)
-        uz = torch.where(launch, uz0.to(x.dtype), uz)
-        w = torch.where(launch, torch.ones_like(w), w)
-        order = torch.where(launch, torch.zeros_like(order), order)
-        left = left - launch.to(left.dtype)
-        ex, ey, ew = zero, zero, zero
-        eo = torch.zeros_like(order)
-        etop = torch.zeros_like(launch)
+        rex, rey, rew, reo, retop = [], [], [], [], []
         n_int = torch.zeros((), dtype=torch.int64, device=x.device)
         for j in range(k):
             u_s, u_d, u_c, u_p = U[j].unbind(0)
+            # launch: an empty slot with quota left starts a photon at the origin, weight 1
+            launch = (w == 0) & (left > 0)
+            x = torch.where(launch, zero, x)
+            y = torch.where(launch, zero, y)
+            z = torch.where(launch, zero, z)
+            ux = torch.where(launch, ux0.to(x.dtype), ux)
+            uy = torch.where(launch, zero, uy)
+            uz = torch.where(launch, uz0.to(x.dtype), uz)
+            w = torch.where(launch, torch.ones_like(w), w)
+            order = torch.where(launch, torch.zeros_like(order), order)
+            left = left - launch.to(left.dtype)
             alive = w > 0
             # hop: free path s = -ln(1 - xi) / sigma_t, cut at the boundary along uz
             s = -torch.log1p(-u_s) * inv_mu_t
@@ -285,11 +307,11 @@ def _make_kernel(slab: bool, use_hg: bool, matched: bool, k: int):
             else:
                 refl = hit & (u_d < _fresnel_inside(uz.abs(), eta))
             esc = hit & ~refl & alive
-            ex = torch.where(esc, x, ex)
-            ey = torch.where(esc, y, ey)
-            ew = torch.where(esc, w, ew)
-            eo = torch.where(esc, order, eo)
-            etop = torch.where(esc, up, etop)
+            rex.append(torch.where(esc, x, zero))
+            rey.append(torch.where(esc, y, zero))
+            rew.append(torch.where(esc, w, zero))
+            reo.append(torch.where(esc, order, 0))
+            retop.append(esc & up)
             w = torch.where(esc, zero, w)
             # drop: the interaction deposits w (1 - albedo) and keeps w albedo
             inter = ~hit & alive
@@ -332,6 +354,9 @@ def _make_kernel(slab: bool, use_hg: bool, matched: bool, k: int):
             roul = roul + gain.to(roul.dtype)
             w = w + gain
             w = torch.where(lose, zero, w)
+        # per step and slot, the record of an escape at that step (ew > 0 marks one)
+        ex, ey, ew = torch.stack(rex), torch.stack(rey), torch.stack(rew)
+        eo, etop = torch.stack(reo), torch.stack(retop)
         return x, y, z, ux, uy, uz, w, order, left, absw, roul, ex, ey, ew, eo, etop, n_int
 
     return kernel
@@ -353,7 +378,7 @@ _KERNELS: dict = {}
 def _get_kernel(slab: bool, use_hg: bool, matched: bool, k: int, compiled: bool):
     key = (slab, use_hg, matched, k, compiled)
     if key not in _KERNELS:
-        fn = _make_kernel(slab, use_hg, matched, k)
+        fn = _make_kernel(slab, use_hg, matched, k, hashed=compiled)
         if compiled:
             fn = torch.compile(fn, dynamic=True, fullgraph=True)
         _KERNELS[key] = fn
@@ -464,7 +489,9 @@ def _simulate(fn, sigma_a, sigma_s, g, eta, thickness, photons, r_edges, theta, 
                         roulette_threshold, roulette_chance], dtype=f64, device=device)
     if compile == "auto":
         compile = photons >= 1_000_000
-    k = int(events_per_call) if events_per_call is not None else 1
+    if events_per_call is None:
+        events_per_call = 8 if compile else 1
+    k = int(events_per_call)
     kernel = _get_kernel(slab, use_hg, matched, k, bool(compile))
     n_events = torch.zeros((), dtype=torch.int64, device=device)
 
@@ -485,15 +512,20 @@ def _simulate(fn, sigma_a, sigma_s, g, eta, thickness, photons, r_edges, theta, 
         roul.zero_()
 
     while True:
-        U = torch.rand((k, 4, x.shape[0]), generator=gen, dtype=dtype, device=device)
+        if compile:
+            # two int32 keys per call; the kernel hashes them into its uniforms
+            U = torch.randint(-(1 << 31), (1 << 31) - 1, (2,), generator=gen, dtype=torch.int32,
+                              device=device)
+        else:
+            U = torch.rand((k, 4, x.shape[0]), generator=gen, dtype=dtype, device=device)
         (x, y, z, ux, uy, uz, w, order, left, absw, roul, ex, ey, ew, eo, etop,
          n_int) = kernel(x, y, z, ux, uy, uz, w, order, left, absw, roul, U, prm)
         n_events += n_int
-        esc = ew > 0
-        idx = esc.nonzero().squeeze(1)
+        ew, ex, ey, eo, etop = (t.view(-1) for t in (ew, ex, ey, eo, etop))
+        idx = (ew > 0).nonzero().squeeze(1)
         if idx.numel():
             we = ew[idx].to(f64)
-            be = batch[idx]
+            be = batch[idx % x.shape[0]]
             oe = eo[idx]
             top = etop[idx]
             single = oe == 1
@@ -612,8 +644,9 @@ def simulate_halfspace(sigma_a: float, sigma_s: float, g: float, eta: float, pho
         compile: run the kernel through ``torch.compile`` (one fused loop per call; the first
             call of a process compiles for 10-30 s on a CPU); ``"auto"`` compiles from 1e6
             photons on.
-        events_per_call: events per slot per kernel call (default 1; more unrolls the loop, which
-            measured no faster here); a photon that dies mid-call waits for the next call.
+        events_per_call: events per slot per kernel call (default 8 compiled, 1 eager); the
+            compiled kernel unrolls them into one pass over the slots, which cuts the per-call
+            overhead that dominates the tail of a run.
 
     Returns:
         :class:`MCResult`.
