@@ -282,6 +282,14 @@ class _TexelSpace(nn.Module):
         self.texture_size = (H, W)
         self.register_buffer("valid_index", vi)
 
+    def _attach_prior(self, fn: str, prior) -> None:
+        """Hold ``prior``, which must describe exactly this module's valid texels."""
+        if prior.n_texels != self.n_texels:
+            raise TorchSSSValueError(
+                f"{fn}(): prior must cover the {self.n_texels} valid texels; got {prior.n_texels}"
+            )
+        self.prior = prior
+
     @property
     def n_texels(self) -> int:
         return int(self.valid_index.numel())
@@ -364,12 +372,8 @@ class GlobalTransfer(_TexelSpace):
         super().__init__()
         fn = "GlobalTransfer"
         self._init_texels(fn, valid_index, texture_size)
-        self.prior = prior
+        self._attach_prior(fn, prior)
         N = self.n_texels
-        if prior.n_texels != N:
-            raise TorchSSSValueError(
-                f"{fn}(): prior must cover the {N} valid texels; got {prior.n_texels}"
-            )
         tv = _as_long("texel_vertices", fn, texel_vertices, (3,))
         dt = torch.get_default_dtype()
         tw = torch.as_tensor(texel_weights, dtype=dt)
@@ -595,12 +599,8 @@ class LocalTransfer(_TexelSpace):
         super().__init__()
         fn = "LocalTransfer"
         self._init_texels(fn, valid_index, texture_size)
-        self.prior = prior
+        self._attach_prior(fn, prior)
         N = self.n_texels
-        if prior.n_texels != N:
-            raise TorchSSSValueError(
-                f"{fn}(): prior must cover the {N} valid texels; got {prior.n_texels}"
-            )
         nb = _as_long("neighbours", fn, neighbours)
         if nb.dim() != 2 or nb.shape[0] != N:
             raise TorchSSSValueError(
