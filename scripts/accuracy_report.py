@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Accuracy of the dipole and the better dipole against Monte Carlo (torchsss.montecarlo).
+"""Accuracy of the dipole and the better dipole against Monte Carlo (torchsss.physics.montecarlo).
 
 Grid: reduced albedo alpha' x anisotropy g x index eta, half-space, normal incidence, with the
 reduced extinction sigma_t' = sigma_a + sigma_s (1 - g) = 1 /mm, so r is in transport mean free
@@ -28,8 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from torchsss import montecarlo as mc  # noqa: E402
-from torchsss.dipole import dipole_rd_annulus, total_diffuse_reflectance  # noqa: E402
+from torchsss.physics import montecarlo as mc  # noqa: E402
+from torchsss.physics.dipole import dipole_rd_annulus, total_diffuse_reflectance  # noqa: E402
 
 RADII = (0.5, 1.0, 2.0, 4.0, 8.0)
 MODELS = ("dipole", "better-dipole")

@@ -19,9 +19,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from torchsss import operators as op
-from torchsss.atlas import build_atlas
-from torchsss.mesh import builtin
+from torchsss.geometry import operators as op
+from torchsss.geometry.atlas import build_atlas
+from torchsss.geometry.mesh import builtin
 
 
 def seam_effect(atlas, table, k: int) -> dict:

@@ -22,7 +22,7 @@ import time
 import numpy as np
 import torch
 
-from torchsss import dipole, materials
+from torchsss.physics import dipole, materials
 
 
 def numpy_rd(r, sigma_a, sigma_sp, eta):

@@ -37,7 +37,7 @@ def run_one(name, ds, cfg, progress):
     import torch
 
     from torchsss.fit import build_model, fit, load_impulses, make_split
-    from torchsss.fit_report import map_correlations, truth_maps
+    from torchsss.fit.report import map_correlations, truth_maps
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -79,8 +79,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
-    from torchsss.dataset import ImpulseDataset
-    from torchsss.fit import _merge, load_config
+    from torchsss.data.dataset import ImpulseDataset
+    from torchsss.fit import load_config, merge_config
 
     root = Path(args.data)
     if not (root / "manifest.json").is_file():
@@ -99,10 +99,10 @@ def main(argv=None) -> int:
     for name, over in runs.items():
         if args.only and name not in args.only:
             continue
-        cfg = load_config(overrides=_merge(base.to_dict(), over))
+        cfg = load_config(overrides=merge_config(base.to_dict(), over))
         results[name], res, data = run_one(name, ds, cfg, args.progress)
         if name == "full" and args.report:
-            from torchsss.fit_report import write_report
+            from torchsss.fit.report import write_report
 
             write_report(res, data, args.report, dataset=ds)
     summary = {"data": str(root), "impulses": len(ds), "texture_size": list(ds.texture_size),

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Benchmark torchsss.montecarlo: photons/s and scattering events/s.
+"""Benchmark torchsss.physics.montecarlo: photons/s and scattering events/s.
 
 Cases (half-space, normal incidence, sigma_t = 1 per mm):
   hard:  albedo 0.99, g = 0.9, eta = 1.4 (long, forward-peaked walks)
@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from torchsss import montecarlo as mc  # noqa: E402
+from torchsss.physics import montecarlo as mc  # noqa: E402
 
 CASES = {
     "hard": (0.99, 0.9, 1.4),

@@ -2,7 +2,7 @@
 
 Builds a ``HierarchicalTransfer`` (dipole prior, all learned corrections switched on, as a fit
 leaves it) on a 30 mm sphere whose atlas is forced to ``S x S`` texels, exports it with
-``torchsss.export.export_onnx`` (which exports the frozen form, ``model.frozen()``, and
+``torchsss.deploy.export_onnx`` (which exports the frozen form, ``model.frozen()``, and
 parity-checks onnxruntime against the live model), then times one frame — a ``(1, 3, S, S)``
 flux texture in, the exitance texture out — in onnxruntime (CPU provider) and in eager torch
 on the frozen form (``no_grad``; ``--live`` also times the live forward), both with the same
@@ -28,10 +28,10 @@ import torch
 
 
 def _model(size: int, kernel_size: int, n_faces: int):
-    from torchsss import materials
-    from torchsss.atlas import build_atlas
-    from torchsss.mesh import builtin
-    from torchsss.transfer import build_transfer
+    from torchsss.geometry.atlas import build_atlas
+    from torchsss.geometry.mesh import builtin
+    from torchsss.model import build_transfer
+    from torchsss.physics import materials
 
     mesh = builtin("sphere", 30.0, n_faces=n_faces)
     area = float(mesh.area)
@@ -68,7 +68,7 @@ def _time(fn, runs: int) -> list[float]:
 
 def bench(size: int, *, runs: int, threads: int, kernel_size: int, n_faces: int,
           eager: bool = True, live: bool = False) -> dict:
-    from torchsss.export import export_onnx, ort_session
+    from torchsss.deploy import export_onnx, ort_session
 
     torch.set_num_threads(threads)
     t0 = time.perf_counter()

@@ -2,7 +2,7 @@
 
 Vertices are spread evenly over a sphere (Fibonacci lattice); the pair pattern is every pair
 within the radius that gives the asked-for pair count (cKDTree through
-``torchsss.operators.vertex_pairs``), minus those inside the split radius. Texels: ``--texels``
+``geometry.operators.vertex_pairs``), minus those inside the split radius. Texels: ``--texels``
 valid texels, each on a triangle of three neighbouring vertices. Prints the bytes of the model's
 state (persistent tensors, derived index buffers, Adam state), the peak resident memory of each
 phase, and timings; ``--json`` for machine-readable output.
@@ -56,8 +56,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    from torchsss import operators
-    from torchsss.transfer import GlobalTransfer, ModulationTexture, PhysicalPrior
+    from torchsss.geometry import operators
+    from torchsss.model import GlobalTransfer, ModulationTexture, PhysicalPrior
 
     report: dict = {"vertices": args.vertices, "texels": args.texels, "channels": args.channels,
                     "threads": args.threads}

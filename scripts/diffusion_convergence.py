@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchsss.dipole import dipole_rd
+from torchsss.physics.dipole import dipole_rd
 from torchsss.simulate import DiffusionSolver, VoxelGrid, robin_halfspace_exitance
 
 GX, GW = np.polynomial.legendre.leggauss(4)

@@ -5,13 +5,13 @@ import importlib
 import pytest
 
 PUBLIC = {
-    "torchsss.optics": ["fresnel_reflectance", "fresnel_transmittance",
+    "torchsss.physics.optics": ["fresnel_reflectance", "fresnel_transmittance",
                         "fresnel_diffuse_reflectance", "boundary_factor_A", "fresnel_moment"],
-    "torchsss.dipole": ["dipole_rd", "DipoleRd", "better_dipole_rd", "BetterDipoleRd",
+    "torchsss.physics.dipole": ["dipole_rd", "DipoleRd", "better_dipole_rd", "BetterDipoleRd",
                         "total_diffuse_reflectance", "alpha_prime_from_reflectance",
                         "coefficients_from_albedo", "dipole_rd_annulus"],
-    "torchsss.materials": ["get", "names", "Material"],
-    "torchsss.bssrdf": ["diffuse_bssrdf", "DiffuseBSSRDF", "single_scattering_brdf",
+    "torchsss.physics.materials": ["get", "names", "Material"],
+    "torchsss.physics.bssrdf": ["diffuse_bssrdf", "DiffuseBSSRDF", "single_scattering_brdf",
                         "henyey_greenstein", "JensenBSSRDF"],
 }
 
@@ -26,6 +26,7 @@ def test_public_names(module):
 def test_lazy_package_attributes():
     import torchsss
 
-    assert torchsss.dipole.dipole_rd is importlib.import_module("torchsss.dipole").dipole_rd
+    mod = importlib.import_module("torchsss.physics.dipole")
+    assert torchsss.physics.dipole.dipole_rd is mod.dipole_rd
     with pytest.raises(AttributeError):
         torchsss.not_a_module  # noqa: B018

@@ -9,8 +9,15 @@ import pytest
 import trimesh
 from PIL import Image
 
-from torchsss.atlas import Atlas, AtlasError, build_atlas, chart_colors, rasterize, write_preview
-from torchsss.mesh import builtin
+from torchsss.geometry.atlas import (
+    Atlas,
+    AtlasError,
+    build_atlas,
+    chart_colors,
+    rasterize,
+    write_preview,
+)
+from torchsss.geometry.mesh import builtin
 
 
 @pytest.fixture(scope="module")
@@ -198,7 +205,7 @@ class TestBuildAtlas:
     @pytest.mark.parametrize("tpm", [1e6, 2000.0])
     def test_size_refused_before_parametrizing(self, sphere, tpm, monkeypatch):
         # xatlas segfaults at 1e6 and takes minutes / 3 GB at 2000: never reach it
-        from torchsss import atlas as atlas_mod
+        from torchsss.geometry import atlas as atlas_mod
 
         def boom(*a, **k):
             raise RuntimeError("parametrizer called")
@@ -326,8 +333,8 @@ class TestAtlasCLI:
 
     def test_huge_density_is_a_clean_error(self, tmp_path, capsys, monkeypatch):
         # used to segfault inside xatlas (rc 139); never let the test reach it
-        from torchsss import atlas as atlas_mod
         from torchsss.cli import main
+        from torchsss.geometry import atlas as atlas_mod
 
         monkeypatch.setattr(atlas_mod, "_xatlas", lambda *a, **k: pytest.fail("xatlas called"))
         assert main(["atlas", "builtin:sphere", "--texels-per-mm", "1e6", "--out",

@@ -9,10 +9,10 @@ import pytest
 import torch
 import trimesh
 
-from torchsss import atlas as atlas_mod
-from torchsss import operators as op
-from torchsss.atlas import AtlasError, build_atlas
-from torchsss.mesh import builtin
+from torchsss.geometry import atlas as atlas_mod
+from torchsss.geometry import operators as op
+from torchsss.geometry.atlas import AtlasError, build_atlas
+from torchsss.geometry.mesh import builtin
 
 
 def _helicoid(turns: float = 2.0, pitch_mm: float = 0.3) -> trimesh.Trimesh:

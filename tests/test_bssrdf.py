@@ -1,4 +1,4 @@
-"""torchsss.bssrdf: S_d against its definition, the single-scattering BRDF against
+"""torchsss.physics.bssrdf: S_d against its definition, the single-scattering BRDF against
 Chandrasekhar's exact single scattering and PHYSICS.md sec. 6.2."""
 
 import math
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchsss import bssrdf, dipole, optics
+from torchsss.physics import bssrdf, dipole, optics
 
 F64 = torch.float64
 

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from torchsss import dataset as dsmod
-from torchsss.dataset import DatasetError, ImpulseDataset, read_manifest, validate
-from torchsss.io import read_exr, write_exr
+from torchsss.data import dataset as dsmod
+from torchsss.data.dataset import DatasetError, ImpulseDataset, read_manifest, validate
+from torchsss.io.exr import read_exr, write_exr
 from torchsss.simulate import ground_truth, simulate_dataset
 
 ARGS = dict(object="sphere", size_mm=10.0, n_faces=1280, voxel_mm=0.5, texels_per_mm=2.0,

@@ -14,7 +14,7 @@ import pytest
 
 from torchsss.cli import main as cli_main
 from torchsss.demo import DemoSettings, run_demo
-from torchsss.export import ort_session, read_sidecar, relative_error
+from torchsss.deploy import ort_session, read_sidecar, relative_error
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = DemoSettings(n_faces=300, impulses=4, voxel_mm=1.5, texels_per_mm=0.6, steps=4,
@@ -62,7 +62,7 @@ class TestDemo:
         assert meta["texture_size"] == manifest["texture_size"]
         assert meta["wavelengths_nm"] == manifest["wavelengths_nm"]
         assert meta["mesh_file"] == manifest["mesh"]
-        from torchsss.export import sha256_file
+        from torchsss.io.files import sha256_file
 
         assert meta["mesh_sha256"] == sha256_file(out / "dataset" / manifest["mesh"])
         assert meta["eta"] is not None and meta["eta"] > 1
@@ -70,14 +70,14 @@ class TestDemo:
     def test_heldout_figure_from_files_with_onnxruntime_alone(self, demo):
         """Anyone can check the relight figure from the files: re-run the ONNX model on the
         saved flux texture and compare with the saved truth exitance."""
-        from torchsss.io import read_exr
+        from torchsss.io.exr import read_exr
 
         out, metrics = demo
         sess = ort_session(out / "model.onnx")
         flux = read_exr(out / "relight" / "point_flux.exr").data.numpy()
         ex = sess.run(None, {"E": flux[None]})[0][0]
         truth = read_exr(out / "relight" / "point_truth_exitance.exr").data.numpy()
-        from torchsss.atlas import Atlas
+        from torchsss.geometry.atlas import Atlas
 
         mask = Atlas.load(out / "dataset" / "atlas.npz").mask
         d = (ex - truth)[:, mask]

@@ -1,4 +1,4 @@
-"""torchsss.dipole against PHYSICS.md tables, a slow reference loop and scipy quadrature."""
+"""torchsss.physics.dipole against PHYSICS.md tables, a slow reference loop and scipy quadrature."""
 
 import math
 
@@ -7,7 +7,7 @@ import pytest
 import scipy.integrate as si
 import torch
 
-from torchsss import dipole
+from torchsss.physics import dipole
 
 F64 = torch.float64
 

@@ -1,4 +1,4 @@
-"""torchsss.export: ONNX export verified in onnxruntime, sidecar, and the exporter traps.
+"""torchsss.deploy: ONNX export verified in onnxruntime, sidecar, and the exporter traps.
 
 The modules below use the op patterns the transfer model contract prescribes (NOTES.md): a
 global term through index buffers (index_select + scatter_add over repeated rows), a local term
@@ -15,7 +15,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from torchsss.export import (
+from torchsss.deploy import (
     ExportError,
     ParityError,
     export_onnx,

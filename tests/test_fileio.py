@@ -7,7 +7,7 @@ import stat
 
 import pytest
 
-from torchsss.fileio import atomic_write, current_umask, write_json
+from torchsss.io.files import atomic_write, current_umask, write_json
 
 
 @pytest.fixture

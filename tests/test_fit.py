@@ -14,7 +14,7 @@ from torchsss import fit as F
 
 @functools.cache
 def plane_atlas(size_mm=8.0, texels_per_mm=2.0):
-    from torchsss import atlas, mesh
+    from torchsss.geometry import atlas, mesh
 
     return atlas.build_atlas(mesh.builtin("plane", size_mm, n_faces=128), texels_per_mm)
 
@@ -25,7 +25,7 @@ def small_config(**over) -> F.FitConfig:
         "model": {"sigma_a": [0.05], "sigma_s_prime": [1.0], "eta": 1.3, "kernel_size": 5},
         "optim": {"steps": 12, "batch_size": 4, "lr": 0.05, "warmup_steps": 2},
     }
-    return F.load_config(overrides=F._merge(base, over))
+    return F.load_config(overrides=F.merge_config(base, over))
 
 
 def synthetic_data(model, texels, noise=0.0, seed=0) -> F.ImpulseData:
@@ -269,7 +269,7 @@ def write_dataset(root, model, texels):
     import numpy as np
     import trimesh
 
-    from torchsss.io import write_exr
+    from torchsss.io.exr import write_exr
 
     at = plane_atlas()
     root.mkdir(parents=True, exist_ok=True)

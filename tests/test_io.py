@@ -10,7 +10,7 @@ import pytest
 import torch
 from PIL import Image
 
-from torchsss.io import ExrError, exr_info, read_exr, tone_map, write_exr, write_png_preview
+from torchsss.io.exr import ExrError, exr_info, read_exr, tone_map, write_exr, write_png_preview
 
 ATTRS = {
     "units": "mm^-2",
@@ -139,7 +139,7 @@ class TestReadErrors:
         assert "Exception" not in out + err  # the library's chatter went into the message
 
     def test_output_captured_only_when_needed(self, tmp_path, monkeypatch):
-        import torchsss.io as tio
+        import torchsss.io.exr as tio
 
         calls = []
         real = tio._capture_c_output

@@ -1,10 +1,10 @@
-"""torchsss.materials: the tables as published (PHYSICS.md sec. 4) and the lookup rules."""
+"""torchsss.physics.materials: the tables as published (PHYSICS.md sec. 4) and the lookup rules."""
 
 import numpy as np
 import pytest
 import torch
 
-from torchsss import dipole, materials
+from torchsss.physics import dipole, materials
 
 
 class TestGet:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from torchsss.mesh import (
+from torchsss.geometry.mesh import (
     MeshError,
     builtin,
     builtin_names,

@@ -1,4 +1,4 @@
-"""Tests for torchsss.montecarlo: published and exact transport references, compared by z-tests
+"""Tests for physics.montecarlo: published and exact transport references, compared by z-tests
 on the tally's own standard error (|z| < 4), energy balance, tallies' bookkeeping, errors."""
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from torchsss import montecarlo as mc
 from torchsss._checks import TorchSSSValueError
-from torchsss.optics import fresnel_reflectance
+from torchsss.physics import montecarlo as mc
+from torchsss.physics.optics import fresnel_reflectance
 
 Z_MAX = 4.0
 
@@ -199,7 +199,7 @@ class TestSimulateSlab:
 
 class TestFresnelInternal:
     def test_against_optics(self):
-        # light inside eta heading out is light from 1 onto 1/eta in torchsss.optics' convention
+        # light inside eta heading out is light from 1 onto 1/eta in optics' convention
         c = torch.linspace(0.0, 1.0, 1001, dtype=torch.float64)
         for eta in (1.3, 1.5):
             ref = fresnel_reflectance(c, torch.tensor(1.0 / eta, dtype=torch.float64))

@@ -9,9 +9,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from torchsss import operators as op
-from torchsss.atlas import build_atlas
-from torchsss.mesh import builtin
+from torchsss.geometry import operators as op
+from torchsss.geometry.atlas import build_atlas
+from torchsss.geometry.mesh import builtin
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +55,7 @@ class TestVertexToTexel:
 
     def test_bad_atlas(self):
         with pytest.raises(ValueError, match=r"vertex_to_texel\(\): atlas must be a "
-                                             r"torchsss.atlas.Atlas; got dict"):
+                                             r"torchsss.geometry.atlas.Atlas; got dict"):
             op.vertex_to_texel({})
 
 

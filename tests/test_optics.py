@@ -1,4 +1,4 @@
-"""torchsss.optics against closed forms, PHYSICS.md spot values and scipy quadrature."""
+"""torchsss.physics.optics against closed forms, PHYSICS.md spot values and scipy quadrature."""
 
 import math
 
@@ -7,7 +7,7 @@ import pytest
 import scipy.integrate as si
 import torch
 
-from torchsss import optics
+from torchsss.physics import optics
 
 F64 = torch.float64
 

@@ -1,4 +1,4 @@
-"""Tests for torchsss.profile_fit and the `torchsss mc` / `torchsss fit-profile` commands."""
+"""Tests for physics.profile_fit and the `torchsss mc` / `torchsss fit-profile` commands."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from torchsss.cli import main
-from torchsss.dipole import dipole_rd_annulus
-from torchsss.profile_fit import ProfileFileError, fit_profile, load_profile
+from torchsss.physics.dipole import dipole_rd_annulus
+from torchsss.physics.profile_fit import ProfileFileError, fit_profile, load_profile
 
 EDGES = np.linspace(0.0, 20.0, 81)
 

@@ -1,4 +1,4 @@
-"""torchsss.relight: lights on atlas texels (closed forms on a plane, shadows on a torus), the
+"""torchsss.render: lights on atlas texels (closed forms on a plane, shadows on a torus), the
 Fresnel terms, the camera lookup, and the relight command with an exported model."""
 
 from __future__ import annotations
@@ -12,11 +12,11 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from torchsss import relight as R
-from torchsss.atlas import build_atlas
+from torchsss import render as R
 from torchsss.cli import main as cli_main
-from torchsss.export import export_onnx
-from torchsss.mesh import builtin
+from torchsss.deploy import export_onnx
+from torchsss.geometry.atlas import build_atlas
+from torchsss.geometry.mesh import builtin
 
 ETA = 1.4
 

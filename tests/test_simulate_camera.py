@@ -100,8 +100,8 @@ class TestBlueNoise:
 
 class TestVisibility:
     def test_sphere_base_unseen(self):
-        from torchsss.atlas import build_atlas
-        from torchsss.mesh import builtin
+        from torchsss.geometry.atlas import build_atlas
+        from torchsss.geometry.mesh import builtin
 
         m = builtin("sphere", 10.0, n_faces=1280)
         a = build_atlas(m, 2.0)
@@ -115,8 +115,8 @@ class TestVisibility:
     def test_occlusion(self):
         # a torus seen only from straight above: the inner wall facing up is seen, texels
         # whose line of sight crosses the tube are not
-        from torchsss.atlas import build_atlas
-        from torchsss.mesh import builtin
+        from torchsss.geometry.atlas import build_atlas
+        from torchsss.geometry.mesh import builtin
 
         m = builtin("torus", 20.0, n_faces=2000)
         a = build_atlas(m, 1.5)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 from torchsss.cli import main
-from torchsss.dataset import ImpulseDataset
+from torchsss.data.dataset import ImpulseDataset
 
 SMALL = ["--object", "sphere", "--size-mm", "8", "--faces", "500", "--voxel-mm", "0.5",
          "--texels-per-mm", "2", "--quiet"]

@@ -11,7 +11,7 @@ from scipy.integrate import quad
 from scipy.special import j0
 
 from torchsss._checks import TorchSSSValueError
-from torchsss.dipole import dipole_rd
+from torchsss.physics.dipole import dipole_rd
 from torchsss.simulate import (
     DiffusionSolver,
     VoxelGrid,
@@ -248,7 +248,7 @@ class TestSurfaceAgainstExact:
         # on the top face of a box mesh, against the exact Robin solution
         import trimesh
 
-        from torchsss.atlas import build_atlas
+        from torchsss.geometry.atlas import build_atlas
         from torchsss.simulate import HomogeneousField, Medium, SurfaceSimulator
 
         m = trimesh.creation.box(extents=BOX)

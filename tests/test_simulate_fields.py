@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from torchsss import materials
 from torchsss._checks import TorchSSSValueError
+from torchsss.physics import materials
 from torchsss.simulate import Medium, Spectrum, make_field, preset_names
 from torchsss.simulate.fields import fbm, gradient_noise
 

@@ -1,4 +1,4 @@
-"""Tests for torchsss.transfer: each module against a naive loop, reciprocity, the impulse fast
+"""Tests for torchsss.model: each module against a naive loop, reciprocity, the impulse fast
 path against the general path, zero residuals == the physical model, gradcheck, errors."""
 
 from __future__ import annotations
@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchsss import dipole
-from torchsss.transfer import (
+from torchsss.model import (
     GlobalTransfer,
     HierarchicalTransfer,
     LocalTransfer,
@@ -21,6 +20,7 @@ from torchsss.transfer import (
     dipole_footprint_rd,
     texel_geometry_from_atlas,
 )
+from torchsss.physics import dipole
 
 DT = torch.float64
 
@@ -513,8 +513,9 @@ class TestHierarchicalTransfer:
             make_model(two).texel_index(torch.tensor([0]), torch.tensor([3]))
 
     def test_on_an_atlas(self):
-        from torchsss import atlas as atlas_mod
-        from torchsss import materials, mesh, operators
+        from torchsss.geometry import atlas as atlas_mod
+        from torchsss.geometry import mesh, operators
+        from torchsss.physics import materials
 
         at = atlas_mod.build_atlas(mesh.builtin("sphere", 12.0, n_faces=300), 1.5)
         mat = materials.get("marble")
@@ -576,7 +577,7 @@ class TestFrozenTransfer:
         assert float(err.max()) < 2e-6 and got.dtype == torch.float32
 
     def test_bands_cover_every_entry(self):
-        from torchsss.transfer import _bands
+        from torchsss.model import _bands
 
         counts = torch.tensor([5, 5, 3, 3, 3, 1])
         for overhead in (0, 1, 100):
@@ -593,6 +594,6 @@ class TestFrozenTransfer:
         with pytest.raises(ValueError, match=r"FrozenTransfer.forward\(\): E must have shape"):
             frozen(torch.rand(1, 2, 3, 3, dtype=DT))
         with pytest.raises(ValueError, match=r"must be a HierarchicalTransfer"):
-            from torchsss.transfer import FrozenTransfer
+            from torchsss.model import FrozenTransfer
 
             FrozenTransfer(torch.nn.Linear(2, 2))

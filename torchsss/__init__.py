@@ -18,9 +18,11 @@ Glossary (units: lengths in mm, coefficients in mm^-1, angles in radians):
 ``S_d``             diffuse BSSRDF (1/pi) F_t R_d F_t [mm^-2 sr^-1]
 ==================  ==========================================================================
 
-Submodules (imported on first use): ``optics`` (Fresnel), ``dipole`` (diffusion profiles),
-``bssrdf`` (S_d and S^(1)), ``materials`` (measured presets), ``montecarlo``, ``io``, ``mesh``,
-``atlas``, ``operators``, ``simulate``, ``dataset``, ``transfer``, ``fit``, ``export``, ``relight``.
+Subpackages, one per stage of the flow (imported on first use; a lower stage never imports a
+higher one): ``io`` (atomic writes, EXR) -> ``physics`` (Fresnel, profiles, BSSRDF, presets, Monte
+Carlo) -> ``geometry`` (mesh, atlas, operators) -> ``data`` (impulse datasets) -> ``simulate``
+(ground truth) -> ``model`` (the hierarchical transfer) -> ``fit`` -> ``deploy`` (frozen form,
+ONNX) -> ``render`` (lights, relighting in onnxruntime) -> ``demo``, ``cli``.
 """
 
 from __future__ import annotations
@@ -30,22 +32,15 @@ import importlib
 __version__ = "0.1.0"
 
 _LAZY = {
-    "optics",
-    "dipole",
-    "materials",
-    "bssrdf",
-    "montecarlo",
-    "profile_fit",
     "io",
-    "mesh",
-    "atlas",
-    "operators",
+    "physics",
+    "geometry",
+    "data",
     "simulate",
-    "dataset",
-    "transfer",
+    "model",
     "fit",
-    "export",
-    "relight",
+    "deploy",
+    "render",
     "demo",
 }
 

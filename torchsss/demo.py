@@ -90,9 +90,9 @@ def _mean(xs) -> float:
 
 
 def _demo_lights(atlas):
-    from torchsss import relight as R
+    from torchsss import render as R
 
-    c, diag = R._bounds(atlas)
+    c, diag = R.atlas_bounds(atlas)
     pos = R.default_light_position(atlas, azimuth_deg=-40.0, elevation_deg=35.0, distance=2.0)
     point = R.PointLight(tuple(float(v) for v in pos), 1.0)
     # the laser comes from the camera's side and hits near the middle of the visible face
@@ -117,11 +117,11 @@ def run_demo(out_dir="demo_out", *, quick: bool = False, settings: DemoSettings 
     """
     import torch
 
-    from torchsss import relight as R
+    from torchsss import render as R
     from torchsss.cli.export import export_checkpoint
-    from torchsss.dataset import ImpulseDataset
-    from torchsss.fileio import write_json
+    from torchsss.data.dataset import ImpulseDataset
     from torchsss.fit import build_model, evaluate, fit, fit_dataset, load_impulses
+    from torchsss.io.files import write_json
     from torchsss.simulate import ground_truth, simulate_dataset
 
     s = settings or (QUICK if quick else FULL)
@@ -234,7 +234,7 @@ def _report(out: Path, metrics: dict, hist: dict, hist_h: dict, lights: list[str
     import matplotlib.pyplot as plt
     from PIL import Image
 
-    from torchsss.fileio import atomic_write
+    from torchsss.io.files import atomic_write
 
     rel = out / "relight"
     rows = len(lights) + 1

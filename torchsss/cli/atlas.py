@@ -44,9 +44,9 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from torchsss.atlas import build_atlas, write_preview
     from torchsss.cli import print_json
-    from torchsss.mesh import builtin, check_mesh, load_mesh
+    from torchsss.geometry.atlas import build_atlas, write_preview
+    from torchsss.geometry.mesh import builtin, check_mesh, load_mesh
 
     if args.mesh.startswith("builtin:"):
         mesh = builtin(args.mesh.split(":", 1)[1], size_mm=args.size_mm, n_faces=args.faces)

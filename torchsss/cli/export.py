@@ -18,7 +18,7 @@ def export_checkpoint(ckpt_path, out, *, mesh=None, atlas=None, tol=None, opset=
     ``copy_assets`` they are copied next to the model as ``NAME.mesh<ext>`` and
     ``NAME.atlas.npz`` so the folder is self-contained.
     """
-    from torchsss import export as X
+    from torchsss import deploy as X
     from torchsss.fit import model_from_checkpoint, read_checkpoint
 
     say = log or (lambda s: None)

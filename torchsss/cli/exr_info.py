@@ -24,7 +24,7 @@ def _fmt(x) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from torchsss.cli import print_json
-    from torchsss.io import exr_info
+    from torchsss.io.exr import exr_info
 
     info = exr_info(args.file)
     if args.json:

@@ -12,7 +12,7 @@ def register(subparsers) -> None:
         help="fit the hierarchical transfer model (dipole prior + learned corrections) to an "
              "impulse dataset",
         description=(
-            "Fit torchsss.transfer.HierarchicalTransfer to the impulse dataset in DIR by "
+            "Fit torchsss.model.HierarchicalTransfer to the impulse dataset in DIR by "
             "gradient descent and write the checkpoint OUT (weights-only; rebuild it with "
             "torchsss.fit.load_model). The held-out split is written to OUT's stem + "
             "'.split.json', the evaluation report (PNG + JSON) to OUT's stem + '_report/'. "

@@ -10,7 +10,7 @@ from torchsss.cli import CLIError, print_json
 
 
 def run(args) -> int:
-    from torchsss.profile_fit import MODELS, ProfileFileError, fit_profile, load_profile
+    from torchsss.physics.profile_fit import MODELS, ProfileFileError, fit_profile, load_profile
 
     try:
         data = load_profile(args.file)

@@ -8,7 +8,7 @@ from torchsss.cli import print_json
 
 
 def _rows():
-    from torchsss import dipole, materials
+    from torchsss.physics import dipole, materials
 
     rows = []
     for name in materials.names():

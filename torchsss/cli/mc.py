@@ -23,8 +23,8 @@ def plot_profile(path, result, title=None) -> None:
     import matplotlib.pyplot as plt
     import torch
 
-    from torchsss.dipole import dipole_rd_annulus
-    from torchsss.fileio import atomic_write
+    from torchsss.io.files import atomic_write
+    from torchsss.physics.dipole import dipole_rd_annulus
 
     e = np.asarray(result.r_edges)
     lo = torch.as_tensor(e[:-1])
@@ -61,7 +61,7 @@ def plot_profile(path, result, title=None) -> None:
 def run(args) -> int:
     import torch
 
-    from torchsss import montecarlo as mc
+    from torchsss.physics import montecarlo as mc
 
     for name, v, z in (("--sigma-a", args.sigma_a, True), ("--sigma-s", args.sigma_s, True)):
         _positive(name, v, allow_zero=z)

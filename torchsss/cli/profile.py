@@ -14,7 +14,7 @@ def _radii(r_max: float, n: int) -> torch.Tensor:
 
 
 def run(args) -> int:
-    from torchsss import dipole, materials
+    from torchsss.physics import dipole, materials
 
     try:
         mat = materials.get(args.material)
@@ -40,7 +40,7 @@ def run(args) -> int:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        from torchsss.fileio import atomic_write
+        from torchsss.io.files import atomic_write
 
         colors = {"R": "tab:red", "G": "tab:green", "B": "tab:blue"}
         fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)

@@ -11,9 +11,9 @@ from torchsss.cli import CLIError, print_json
 def _light(args, atlas, channels):
     import numpy as np
 
-    from torchsss import relight as R
+    from torchsss import render as R
 
-    center = R._bounds(atlas)[0]
+    center = R.atlas_bounds(atlas)[0]
     pos = np.asarray(args.pos, float) if args.pos else R.default_light_position(atlas)
     target = np.asarray(args.target, float) if args.target else center
     direction = target - pos
@@ -31,8 +31,8 @@ def _light(args, atlas, channels):
 def run(args) -> int:
     from tqdm import tqdm
 
-    from torchsss import relight as R
-    from torchsss.export import sha256_file
+    from torchsss import render as R
+    from torchsss.io.files import sha256_file
 
     try:
         model = R.OnnxTransfer(args.model, threads=args.threads)

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from torchsss._checks import TorchSSSValueError
-from torchsss.fileio import atomic_write, write_json
+from torchsss.io.files import atomic_write, write_json
 from torchsss.simulate.camera import HDRCamera, blue_noise_texels, visible_texels
 from torchsss.simulate.diffusion import VoxelGrid
 from torchsss.simulate.fields import DEFAULT_WAVELENGTHS_NM, make_field
@@ -41,11 +41,11 @@ def material_channels(wavelengths_nm) -> list[str]:
 
 
 def load_object(obj: str, *, size_mm: float = 30.0, n_faces: int = 5000, scale: float = 1.0):
-    """``(mesh, spec)``: a built-in name (:func:`torchsss.mesh.builtin_names`) or a mesh file,
+    """``(mesh, spec)``: a built-in name (``geometry.mesh.builtin_names``) or a mesh file,
     welded into a watertight ``trimesh.Trimesh`` for voxelization."""
     import trimesh
 
-    from torchsss.mesh import builtin, builtin_names, load_mesh, weld
+    from torchsss.geometry.mesh import builtin, builtin_names, load_mesh, weld
 
     if obj in builtin_names() or obj.startswith("builtin:"):
         name = obj.split(":", 1)[1] if obj.startswith("builtin:") else obj
@@ -113,7 +113,7 @@ def _log_image(img: np.ndarray, decades: float = 6.0) -> np.ndarray:
 
 def write_preview(path, tiles: list[np.ndarray], cols: int = 4) -> None:
     """A PNG grid of ``(H, W)`` tiles already in [0, 1] (1-texel gaps)."""
-    from torchsss.io import write_png_preview
+    from torchsss.io.exr import write_png_preview
 
     up = max(1, -(-192 // max(tiles[0].shape)))  # small atlases: nearest-neighbour upscale
     tiles = [np.kron(t, np.ones((up, up))) for t in tiles]
@@ -208,8 +208,8 @@ def simulate_dataset(out_dir, *, object: str = "sphere", material: str = "marble
     _clean_temporaries(root)
 
     # geometry: atlas, mesh with UVs, voxel grid (kept so the truth can be rebuilt exactly)
-    from torchsss.atlas import Atlas, build_atlas
-    from torchsss.io import write_exr
+    from torchsss.geometry.atlas import Atlas, build_atlas
+    from torchsss.io.exr import write_exr
 
     timings = {}
     t0 = time.perf_counter()
@@ -321,7 +321,7 @@ class _ChannelJob:
             root, sim, cam, visible, wl, seed)
 
     def __call__(self, c: int, ents: list[dict], tick) -> dict:
-        from torchsss.io import write_exr
+        from torchsss.io.exr import write_exr
 
         out = {"channel": c, "saturated": 0, "below_floor": 0}
         for s in range(0, len(ents), _BATCH):
@@ -387,7 +387,7 @@ def _run_parallel(job, per_channel: dict, workers: int, bar) -> list[dict]:
 
 
 def _preview(root: Path, sim: SurfaceSimulator, plan: list[dict], wl: list[float]) -> None:
-    from torchsss.io import read_exr
+    from torchsss.io.exr import read_exr
 
     H, W = sim.H, sim.W
     tiles = []
@@ -411,7 +411,7 @@ def ground_truth(dataset_dir) -> SurfaceSimulator:
     of flux entering per texel ``E (B, C, H, W)`` [W]: the same illumination through the same
     simulator that made the dataset's ``truth/impulses``.
     """
-    from torchsss.atlas import Atlas
+    from torchsss.geometry.atlas import Atlas
 
     root = Path(dataset_dir)
     sim_path = root / SIMULATION_FILE

@@ -37,10 +37,10 @@ _DIRS = [(0, -1), (0, 1), (1, -1), (1, 1), (2, -1), (2, 1)]
 
 
 def boundary_A(eta: float, method: str = "polynomial") -> float:
-    """``A = (1 + F_dr) / (1 - F_dr)`` from :func:`torchsss.optics.boundary_factor_A`."""
+    """``A = (1 + F_dr) / (1 - F_dr)`` from :func:`torchsss.physics.optics.boundary_factor_A`."""
     import torch
 
-    from torchsss import optics
+    from torchsss.physics import optics
 
     return float(optics.boundary_factor_A(torch.tensor(float(eta), dtype=torch.float64),
                                           method=method))
@@ -296,7 +296,7 @@ class DiffusionSolver:
         sigma_a, sigma_s_prime: ``(N,)`` coefficients per interior voxel [mm^-1] (or scalars).
         eta: relative refractive index of the object.
         fresnel_method: how ``F_dr`` is computed for ``A`` (``"polynomial"`` as in the dipole, or
-            ``"exact"``), passed to :func:`torchsss.optics.boundary_factor_A`.
+            ``"exact"``), passed to :func:`torchsss.physics.optics.boundary_factor_A`.
         A: override the boundary factor directly (then ``eta`` is only recorded).
 
     ``solve(q)`` takes the power deposited per voxel ``q (N,)`` or ``(N, k)`` [W] and returns the

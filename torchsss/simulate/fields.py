@@ -12,7 +12,7 @@ Presets (:func:`preset_names`, :func:`make_field`):
   interfaces; spectral shapes after Jacques 2013, thicknesses scaled up so that a 0.25-0.5 mm
   voxel grid resolves them. Illustrative, not a measured skin.
 - ``inclusions``: a milky block with absorbing and strongly scattering spherical inclusions.
-- ``homogeneous:<name>``: any material of :mod:`torchsss.materials`.
+- ``homogeneous:<name>``: any material of :mod:`torchsss.physics.materials`.
 
 References:
     Jensen, Marschner, Levoy, Hanrahan 2001, "A practical model for subsurface light transport",
@@ -33,7 +33,7 @@ from torchsss._checks import TorchSSSValueError
 DEFAULT_WAVELENGTHS_NM: tuple[float, ...] = (635.0, 532.0, 476.0)
 
 # Nominal wavelengths assigned to the R, G, B channels of RGB-measured tables (Jensen 2001 and
-# torchsss.materials): the DISCO laser lines. Other wavelengths interpolate between them.
+# torchsss.physics.materials): the DISCO laser lines. Other wavelengths interpolate between them.
 RGB_NOMINAL_NM: tuple[float, ...] = (635.0, 532.0, 476.0)
 
 
@@ -312,14 +312,14 @@ def _as_list(x) -> list[float]:
 
 
 def _table_medium(name: str) -> Medium:
-    """A :mod:`torchsss.materials` preset as a :class:`Medium` (its R, G, B at RGB_NOMINAL_NM)."""
-    from torchsss import materials
+    """A :mod:`torchsss.physics.materials` preset as a :class:`Medium`."""
+    from torchsss.physics import materials
 
     m = materials.get(name)
     return Medium.rgb(m.name, _as_list(m.sigma_a), _as_list(m.sigma_s_prime))
 
 
-# Jensen et al. 2001, Fig. 5, marble (R, G, B) [mm^-1], from torchsss.materials.
+# Jensen et al. 2001, Fig. 5, marble (R, G, B) [mm^-1], from torchsss.physics.materials.
 _MARBLE = _table_medium("Marble")
 # Dark grey-green vein: illustrative, 25-60x the marble's absorption, 1.3x its scattering.
 _VEIN = Medium.rgb("marble vein", (0.05, 0.12, 0.30), (2.9, 3.4, 3.9))
@@ -358,8 +358,8 @@ _PRESETS = ("marble-veined", "skin-layered", "inclusions")
 
 def preset_names() -> list[str]:
     """Names accepted by :func:`make_field`: the procedural presets and ``homogeneous:<name>`` for
-    every :func:`torchsss.materials.names` entry."""
-    from torchsss import materials
+    every :func:`torchsss.physics.materials.names` entry."""
+    from torchsss.physics import materials
 
     return [*_PRESETS, *(f"homogeneous:{n}" for n in materials.names())]
 
@@ -412,20 +412,20 @@ def make_field(name: str, *, seed: int = 0, wavelengths_nm=DEFAULT_WAVELENGTHS_N
             radii_mm=tuple(radii.tolist()), kinds=tuple(int(x) for x in kinds),
         )
     if name.startswith("homogeneous:"):
-        from torchsss import materials
+        from torchsss.physics import materials
 
         mat_name = name.split(":", 1)[1]
         if mat_name not in materials.names():
             raise TorchSSSValueError(
                 f"{fn}(): name must be one of {list(_PRESETS)} or homogeneous:<name> with a "
-                f"torchsss.materials name (torchsss simulate --material list); got {name!r}"
+                f"torchsss.physics.materials name (torchsss simulate --material list); got {name!r}"
             )
         m = materials.get(mat_name)
         return HomogeneousField(name, eta=float(m.eta), wavelengths_nm=wl, seed=seed,
                                 medium=_table_medium(mat_name))
     raise TorchSSSValueError(
         f"{fn}(): name must be one of {list(_PRESETS)} or homogeneous:<name> with a "
-        f"torchsss.materials name (torchsss simulate --material list); got {name!r}"
+        f"torchsss.physics.materials name (torchsss simulate --material list); got {name!r}"
     )
 
 

@@ -1,7 +1,7 @@
 """The ground-truth simulator on a texture atlas: flux entering per texel -> exitance per texel.
 
 :class:`SurfaceSimulator` couples a :class:`~torchsss.simulate.diffusion.VoxelGrid` of the object,
-a material field and an :class:`~torchsss.atlas.Atlas`:
+a material field and an :class:`~torchsss.geometry.atlas.Atlas`:
 
 - flux entering at texel t [W] becomes a point source one reduced mean free path
   ``1 / sigma_t'(x_t)`` below the texel's surface point (``x_t - n_t / sigma_t'``), spread

@@ -152,7 +152,7 @@ class MCResult:
 
     def save(self, path) -> None:
         """Write the profile ``.npz`` atomically (keys documented in docs/montecarlo.md)."""
-        from torchsss.fileio import atomic_write
+        from torchsss.io.files import atomic_write
 
         with atomic_write(path, "wb") as f:
             np.savez(f, **self.as_npz_dict())

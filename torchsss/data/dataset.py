@@ -6,7 +6,7 @@ resampling)::
     manifest.json            format, version, mesh, atlas, texture size, wavelengths, units,
                              impulses
     mesh.ply | mesh.obj      the mesh with its UVs
-    atlas.npz                the atlas maps (torchsss.atlas.Atlas.save)
+    atlas.npz                the atlas maps (torchsss.geometry.atlas.Atlas.save)
     impulses/<id>.exr        channels response, mask, sigma   (H, W) float32, one wavelength each
     truth/                   simulated data only: material.exr, impulses/<id>.exr (response),
                              voxels.npz (the simulation grid), visibility.exr
@@ -198,7 +198,7 @@ def read_manifest(root, *, check_files: bool = True) -> dict:
 def read_impulse(root, entry: dict, texture_size, *, truth: bool = True) -> dict:
     """Read and check one impulse's EXR file(s): returns numpy ``response``, ``mask``, ``sigma``
     (and ``truth`` when listed and asked for)."""
-    from torchsss.io import ExrError, read_exr
+    from torchsss.io.exr import ExrError, read_exr
 
     root = Path(root)
     H, W = texture_size
@@ -270,7 +270,7 @@ class ImpulseDataset(_Base):
     """
 
     def __init__(self, root, *, truth: bool = True, channels=None):
-        from torchsss.atlas import Atlas
+        from torchsss.geometry.atlas import Atlas
 
         self.root = Path(root)
         self.manifest = read_manifest(self.root)

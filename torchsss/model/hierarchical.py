@@ -70,7 +70,7 @@ __all__ = [
 
 
 def _dipole_rd(r, sigma_a, sigma_s_prime, eta):
-    from torchsss.dipole import dipole_rd
+    from torchsss.physics.dipole import dipole_rd
 
     return dipole_rd(r, sigma_a, sigma_s_prime, eta)
 
@@ -966,7 +966,7 @@ class FrozenTransfer(nn.Module):
     ``HierarchicalTransfer.forward`` re-derives the kernels, pair throughputs and ``rho`` from
     the parameters (dipole prior times residuals) on every call; here they are constants, so
     ``forward`` is a handful of gathers, multiplies and sums over fixed index tables -- the graph
-    :func:`torchsss.export.export_onnx` ships (no constant folding needed). All index tables
+    :func:`torchsss.deploy.export_onnx` ships (no constant folding needed). All index tables
     point into the flattened ``(B, C, H*W)`` input directly, so the valid texels are never
     gathered first. With ``E`` flattened to ``(B, C, H*W)`` and ``N`` valid texels:
 
@@ -1139,10 +1139,10 @@ def texel_geometry_from_atlas(atlas) -> dict:
 
     Returns a dict with ``valid_index (N,)``, ``texture_size (H, W)``, ``position (N, 3)`` mm,
     ``area (N,)`` mm^2, ``texel_vertices (N, 3)`` and ``texel_weights (N, 3)`` (the rows of
-    ``P = torchsss.operators.vertex_to_texel(atlas)``, welded vertices) and ``vertices (V, 3)``
+    ``P = operators.vertex_to_texel(atlas)``, welded vertices) and ``vertices (V, 3)``
     mm (``atlas.mesh_vertices``, continuous across UV seams).
     """
-    from torchsss import operators
+    from torchsss.geometry import operators
 
     mask = torch.as_tensor(atlas.mask).bool()
     H, W = mask.shape
@@ -1210,7 +1210,7 @@ def build_transfer(
     """Build a ``HierarchicalTransfer`` on an ``Atlas`` with constant initial coefficients.
 
     Args:
-        atlas: a ``torchsss.atlas.Atlas``.
+        atlas: a ``torchsss.geometry.atlas.Atlas``.
         sigma_a, sigma_s_prime: ``(C,)`` initial coefficients [mm^-1]; eta: index (> 1).
         kernel_size: odd ``k`` of the local kernels.
         split_radius_mm: near/far split; default ``(k // 2)`` texel pitches, the radius of the
@@ -1221,7 +1221,7 @@ def build_transfer(
             ``texel_residual``, ``modulation``, the radial correction) unless set one by one.
         max_pairs: raise if the pattern would hold more pairs.
     """
-    from torchsss import operators
+    from torchsss.geometry import operators
 
     fn = "build_transfer"
     if kernel_size < 1 or kernel_size % 2 == 0:

@@ -39,8 +39,14 @@ from torchsss._checks import (
     check_range,
     common_float,
 )
-from torchsss.dipole import MODELS, SIGMA_A_FLOOR, BetterDipoleRd, DipoleRd, profile_function
-from torchsss.optics import _fresnel_r
+from torchsss.physics.dipole import (
+    MODELS,
+    SIGMA_A_FLOOR,
+    BetterDipoleRd,
+    DipoleRd,
+    profile_function,
+)
+from torchsss.physics.optics import _fresnel_r
 
 __all__ = ["diffuse_bssrdf", "DiffuseBSSRDF", "henyey_greenstein", "single_scattering_brdf",
            "JensenBSSRDF"]

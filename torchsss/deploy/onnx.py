@@ -25,7 +25,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import datetime as _dt
-import hashlib
 import io
 import json
 import os
@@ -40,7 +39,7 @@ import numpy as np
 import torch
 
 from torchsss._checks import TorchSSSValueError
-from torchsss.fileio import write_json
+from torchsss.io.files import sha256_file, write_json
 
 __all__ = [
     "SIDECAR_FORMAT",
@@ -57,7 +56,6 @@ __all__ = [
     "run_onnx",
     "read_sidecar",
     "validate_sidecar",
-    "sha256_file",
 ]
 
 SIDECAR_FORMAT = "torchsss-transfer-onnx"
@@ -111,15 +109,6 @@ class ExportResult:
     @property
     def max_rel_err(self) -> float:
         return float(self.sidecar["parity"]["max_rel_err"])
-
-
-def sha256_file(path) -> str:
-    """Hex SHA-256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -633,7 +622,7 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
             ``"torchscript"`` (the legacy tracer, kept so its known failures can be tested).
         freeze: when the model has a ``frozen()`` method (``HierarchicalTransfer``), export
             ``model.frozen()`` (every parameter-derived weight evaluated once into buffers, see
-            ``torchsss.transfer.FrozenTransfer``) instead of the live forward; the parity check
+            ``torchsss.model.FrozenTransfer``) instead of the live forward; the parity check
             still compares onnxruntime with the *live* model.
         fold: evaluate the input-independent part of the graph once (see
             :func:`fold_constants`); the parity check runs on the folded graph. Default

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchsss.fileio import atomic_write, write_json
+from torchsss.io.files import atomic_write, write_json
 
 __all__ = ["write_report", "truth_maps", "map_correlations"]
 
@@ -36,7 +36,7 @@ def truth_maps(dataset) -> dict | None:
     path = Path(dataset.root) / entry
     if not path.is_file():
         return None
-    from torchsss.io import read_exr
+    from torchsss.io.exr import read_exr
 
     img = read_exr(path)
     chans = list(img.channels)

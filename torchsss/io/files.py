@@ -1,8 +1,12 @@
-"""Atomic file writes: nothing is ever left half-written under its final name."""
+"""Atomic file writes and file digests: nothing is ever left half-written under its final name.
+
+Torch-free and importing nothing of torchsss, so ``rig`` (which must not need torch) uses it too.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import tempfile
@@ -72,3 +76,12 @@ def write_json(path, obj, indent: int = 2) -> None:
     with atomic_write(path, "w") as f:
         json.dump(obj, f, indent=indent)
         f.write("\n")
+
+
+def sha256_file(path) -> str:
+    """Hex SHA-256 of a file's bytes (read in 1 MiB blocks)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()

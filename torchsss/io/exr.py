@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from torchsss._checks import TorchSSSValueError
-from torchsss.fileio import atomic_write
+from torchsss.io.files import atomic_write
 
 __all__ = ["ExrError", "ExrImage", "read_exr", "write_exr", "exr_info", "write_png_preview",
            "tone_map"]

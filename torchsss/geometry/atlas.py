@@ -8,7 +8,8 @@ the interpolated normal (from the welded mesh, so smooth across seams), the char
 surface area it covers (mm^2: the texel's footprint times the face's 3D-to-UV area ratio).
 
 All :class:`Atlas` fields are numpy arrays (cheap to save, pickle and index); the operators in
-:mod:`torchsss.operators` turn them into torch tensors. Per-texel maps are float32, vertices and
+:mod:`~torchsss.geometry.operators` turn
+them into torch tensors. Per-texel maps are float32, vertices and
 UVs float64.
 """
 
@@ -24,7 +25,7 @@ import numpy as np
 import torch
 
 from torchsss._checks import TorchSSSValueError
-from torchsss.fileio import atomic_write
+from torchsss.io.files import atomic_write
 
 __all__ = ["Atlas", "AtlasError", "build_atlas", "rasterize", "chart_colors", "write_preview"]
 
@@ -586,7 +587,7 @@ def build_atlas(mesh, texels_per_mm: float, padding: int = 2, *, resolution: int
     """Parametrize a mesh and rasterize its atlas into texel maps.
 
     Args:
-        mesh: a ``trimesh.Trimesh`` in mm (see :func:`torchsss.mesh.load_mesh`).
+        mesh: a ``trimesh.Trimesh`` in mm (see :func:`torchsss.geometry.mesh.load_mesh`).
         texels_per_mm: texel density along the surface (texels per mm).
         padding: gutter between charts, in texels (xatlas and fast).
         resolution: force a square ``resolution x resolution`` grid (the charts are packed into
@@ -604,7 +605,7 @@ def build_atlas(mesh, texels_per_mm: float, padding: int = 2, *, resolution: int
     Returns:
         :class:`Atlas`.
     """
-    from torchsss.mesh import weld
+    from torchsss.geometry.mesh import weld
 
     fn = "build_atlas"
     if not (isinstance(texels_per_mm, (int, float)) and math.isfinite(texels_per_mm)
@@ -770,6 +771,6 @@ def chart_colors(atlas: Atlas) -> np.ndarray:
 
 def write_preview(atlas: Atlas, path) -> None:
     """Write :func:`chart_colors` as a PNG (atomically)."""
-    from torchsss.io import write_png_preview
+    from torchsss.io.exr import write_png_preview
 
     write_png_preview(path, chart_colors(atlas), method="clamp", auto=False, srgb=False)

@@ -27,7 +27,7 @@ from torchsss._checks import (
     check_range,
     common_float,
 )
-from torchsss.optics import boundary_factor_A, fresnel_moment
+from torchsss.physics.optics import boundary_factor_A, fresnel_moment
 
 __all__ = [
     "dipole_rd",

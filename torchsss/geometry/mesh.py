@@ -1,7 +1,8 @@
 """Meshes: loading (OBJ, PLY, STL, GLB/glTF via trimesh), validation and repair, built-in objects.
 
 Lengths are mm throughout; ``scale`` converts a file in other units at the one boundary (load).
-A mesh's own UVs are kept (``mesh.visual.uv``); :func:`torchsss.atlas.build_atlas` uses them
+A mesh's own UVs are kept (``mesh.visual.uv``); :func:`~torchsss.geometry.atlas.build_atlas`
+uses them
 when present and parametrizes with xatlas otherwise.
 
 Validation says what is wrong. Repaired (and reported in :class:`MeshReport`): duplicate

@@ -46,7 +46,7 @@ __all__ = [
 def _check_atlas(fn: str, atlas) -> None:
     for name in ("mask", "face_id", "barycentric", "faces", "vmapping", "area_mm2"):
         if not hasattr(atlas, name):
-            raise TorchSSSValueError(f"{fn}(): atlas must be a torchsss.atlas.Atlas; got "
+            raise TorchSSSValueError(f"{fn}(): atlas must be a torchsss.geometry.atlas.Atlas; got "
                                      f"{type(atlas).__name__} without {name!r}")
 
 
@@ -73,7 +73,7 @@ def vertex_to_texel(atlas, *, welded: bool = True, dtype: torch.dtype = torch.fl
     """Barycentric interpolation ``P``: vertex values to texel centres.
 
     Args:
-        atlas: :class:`torchsss.atlas.Atlas`.
+        atlas: :class:`torchsss.geometry.atlas.Atlas`.
         welded: columns are welded mesh vertices (default) or seam-split atlas vertices.
 
     Returns:
@@ -94,7 +94,7 @@ def texel_to_vertex(atlas, *, welded: bool = True, normalize: bool = False,
     """Area-weighted gather ``Q = P^T diag(area_mm2)``: texel values to vertices.
 
     Args:
-        atlas: :class:`torchsss.atlas.Atlas`.
+        atlas: :class:`torchsss.geometry.atlas.Atlas`.
         welded: rows are welded mesh vertices (default) or atlas vertices.
         normalize: divide each row by its sum (the vertex's area), giving an area-weighted
             average instead of an integral (then no longer the adjoint of ``P``).
@@ -160,7 +160,7 @@ def seam_neighbour_table(atlas, k: int, *, min_normal_dot: float = 0.0,
     part's far side is not taken; failing that the nearest.
 
     Args:
-        atlas: :class:`torchsss.atlas.Atlas`.
+        atlas: :class:`torchsss.geometry.atlas.Atlas`.
         k: odd window size (e.g. 7).
 
     Returns:

@@ -44,8 +44,8 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
 from torchsss._checks import TorchSSSValueError
-from torchsss.fileio import atomic_write, write_json
-from torchsss.transfer import (
+from torchsss.io.files import atomic_write, sha256_file, write_json
+from torchsss.model import (
     GlobalTransfer,
     HierarchicalTransfer,
     LocalTransfer,
@@ -65,6 +65,7 @@ __all__ = [
     "ImpulseData",
     "FitResult",
     "load_config",
+    "merge_config",
     "load_impulses",
     "make_split",
     "build_model",
@@ -99,7 +100,7 @@ class CheckpointError(TorchSSSValueError):
 class ModelConfig:
     """How the model is built (``[model]``).
 
-    ``material`` names the ``torchsss.materials`` preset of the initial (and homogeneous) maps;
+    ``material`` names the ``physics.materials`` preset of the initial (and homogeneous) maps;
     ``sigma_a``/``sigma_s_prime``/``eta`` override it (empty / 0 = the preset's).
     ``split_radius_mm = 0`` is ``(kernel_size // 2)`` texel pitches; ``far_radius_mm = 0`` keeps
     every vertex pair beyond the split. ``residuals = false`` gives the physical model (maps and
@@ -293,14 +294,16 @@ def load_config(path=None, overrides: dict | None = None) -> FitConfig:
         except tomllib.TOMLDecodeError as exc:
             raise FitConfigError(f"load_config(): {source} is not valid TOML: {exc}") from None
     if overrides:
-        d = _merge(d, overrides)
+        d = merge_config(d, overrides)
     return FitConfig.from_dict(d, source)
 
 
-def _merge(a: dict, b: dict) -> dict:
+def merge_config(a: dict, b: dict) -> dict:
+    """``a`` updated by ``b``, recursively for nested tables (config overrides)."""
     out = dict(a)
     for k, v in b.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        nested = isinstance(v, dict) and isinstance(out.get(k), dict)
+        out[k] = merge_config(out[k], v) if nested else v
     return out
 
 
@@ -454,7 +457,7 @@ def make_split(data: ImpulseData, fraction: float, seed: int) -> tuple[list[int]
 
 
 def _initial_coefficients(cfg: ModelConfig, channels: int):
-    from torchsss import materials
+    from torchsss.physics import materials
 
     if cfg.sigma_a:
         sa, ssp = list(cfg.sigma_a), list(cfg.sigma_s_prime)
@@ -943,14 +946,6 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
     return FitResult(model, history, train, holdout, ev, time.perf_counter() - t0, o.steps)
 
 
-def _sha256_file(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for blk in iter(lambda: f.read(1 << 20), b""):
-            h.update(blk)
-    return h.hexdigest()
-
-
 def split_path(out) -> Path:
     """Where ``fit_dataset`` writes the held-out split for checkpoint ``out``."""
     out = Path(out)
@@ -964,7 +959,7 @@ def fit_dataset(data_dir, out, config: FitConfig | None = None, *, resume: bool 
     With ``resume`` the checkpoint ``out`` must exist and come from the same config and data;
     the fit continues from its step. ``report_dir`` (optional) receives the evaluation report.
     """
-    from torchsss.dataset import ImpulseDataset
+    from torchsss.data.dataset import ImpulseDataset
 
     cfg = config or FitConfig()
     out = Path(out)
@@ -972,7 +967,7 @@ def fit_dataset(data_dir, out, config: FitConfig | None = None, *, resume: bool 
     manifest = Path(ds.root) / "manifest.json"
     data_info = {
         "root": str(Path(ds.root).resolve()),
-        "manifest_sha256": _sha256_file(manifest),
+        "manifest_sha256": sha256_file(manifest),
         "atlas": str(ds.manifest.get("atlas", "atlas.npz")),
         "mesh": str(ds.manifest.get("mesh", "")),
         "wavelengths_nm": [float(w) for w in ds.wavelengths_nm],
@@ -1010,7 +1005,7 @@ def fit_dataset(data_dir, out, config: FitConfig | None = None, *, resume: bool 
     res = fit(model, data, cfg, train=train, holdout=hold, out=out, build=build,
               data_info=data_info, resume_from=resume_from, progress=progress, callback=callback)
     if report_dir is not None:
-        from torchsss.fit_report import write_report
+        from torchsss.fit.report import write_report
 
         write_report(res, data, report_dir, dataset=ds)
     return res

@@ -33,7 +33,7 @@ The chain, per spectral channel ``c`` (units: mm, W, sr):
    valid texels only (gutters never leak in).
 
 Everything here is numpy + trimesh + onnxruntime; torch is used only for the Fresnel functions of
-:mod:`torchsss.optics` (plain tensor math), never to run the model.
+:mod:`torchsss.physics.optics` (plain tensor math), never to run the model.
 """
 
 from __future__ import annotations
@@ -58,6 +58,7 @@ __all__ = [
     "OnnxTransfer",
     "make_pattern",
     "scene_mesh",
+    "atlas_bounds",
     "illuminate",
     "entering_flux",
     "exit_radiance_factor",
@@ -260,7 +261,8 @@ def _first_hit_distance(scene, origins: np.ndarray, dirs: np.ndarray) -> np.ndar
     return t
 
 
-def _bounds(atlas) -> tuple[np.ndarray, float]:
+def atlas_bounds(atlas) -> tuple[np.ndarray, float]:
+    """Centre (3,) [mm] and diagonal [mm] of the bounding box of the atlas's mesh."""
     v = np.asarray(atlas.mesh_vertices, np.float64)
     lo, hi = v.min(0), v.max(0)
     return 0.5 * (lo + hi), float(np.linalg.norm(hi - lo))
@@ -284,7 +286,7 @@ def illuminate(atlas, light, channels: int, *, scene=None, shadows: bool = True)
     """Irradiance on every valid texel of ``atlas`` from one light.
 
     Args:
-        atlas: :class:`torchsss.atlas.Atlas`.
+        atlas: :class:`torchsss.geometry.atlas.Atlas`.
         light: :class:`PointLight`, :class:`SpotLight`, :class:`LaserSpot` or
             :class:`ProjectedPattern`.
         channels: number of spectral channels ``C``.
@@ -301,7 +303,7 @@ def illuminate(atlas, light, channels: int, *, scene=None, shadows: bool = True)
     n = np.asarray(atlas.normal, np.float64).reshape(-1, 3)[vi]
     if scene is None and shadows:
         scene = scene_mesh(atlas)
-    eps = _EPS_REL * _bounds(atlas)[1]
+    eps = _EPS_REL * atlas_bounds(atlas)[1]
     C = int(channels)
     if isinstance(light, LaserSpot):
         o = _vec3(fn, "origin_mm", light.origin_mm)
@@ -400,7 +402,7 @@ def entering_flux(illum: Illumination, area_mm2, eta: float) -> np.ndarray:
     """
     import torch
 
-    from torchsss.optics import fresnel_transmittance
+    from torchsss.physics.optics import fresnel_transmittance
 
     ft = fresnel_transmittance(torch.from_numpy(np.asarray(illum.cos_i, np.float64)),
                                float(eta)).numpy()
@@ -414,7 +416,7 @@ def exit_radiance_factor(cos_o, eta: float) -> np.ndarray:
     hemisphere with weight ``cos theta_o``."""
     import torch
 
-    from torchsss.optics import fresnel_moment, fresnel_transmittance
+    from torchsss.physics.optics import fresnel_moment, fresnel_transmittance
 
     c = torch.as_tensor(np.clip(np.asarray(cos_o, np.float64), 0.0, 1.0))
     f_dr_ext = float(2.0 * fresnel_moment(torch.tensor(float(eta), dtype=torch.float64), 1,
@@ -481,7 +483,7 @@ def default_light_position(atlas, azimuth_deg: float = -60.0, elevation_deg: flo
                            distance: float = 2.0) -> np.ndarray:
     """A position ``distance`` bounding-box diagonals from the object's centre, at the given
     azimuth (about +z, from +x) and elevation [degrees]."""
-    c, diag = _bounds(atlas)
+    c, diag = atlas_bounds(atlas)
     a, e = math.radians(azimuth_deg), math.radians(elevation_deg)
     return c + distance * diag * np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a),
                                            math.sin(e)])
@@ -490,7 +492,7 @@ def default_light_position(atlas, azimuth_deg: float = -60.0, elevation_deg: flo
 def default_camera(atlas, width_px: int = 256, height_px: int = 256, *,
                    azimuth_deg: float = -70.0, elevation_deg: float = 30.0) -> Camera:
     """A camera looking at the object's centre, framing its bounding sphere."""
-    c, diag = _bounds(atlas)
+    c, diag = atlas_bounds(atlas)
     fov = 30.0
     radius = float(np.linalg.norm(np.asarray(atlas.mesh_vertices) - c, axis=1).max())
     dist = radius / math.sin(math.radians(fov) / 2) * 1.08
@@ -596,7 +598,7 @@ def to_display(img: np.ndarray, scale: float | None = None) -> tuple[np.ndarray,
     ``scale`` divides the linear values before the Reinhard curve ``2x / (1 + x)`` (default:
     the 99.5th percentile of the positive values over everything). Returns ``(uint8, scale)``.
     """
-    from torchsss.io import tone_map
+    from torchsss.io.exr import tone_map
 
     a = np.asarray(img, np.float64)
     if a.shape[-3] != 3:
@@ -614,7 +616,7 @@ def write_gif(path, frames_u8: np.ndarray, fps: float = 10.0) -> None:
     """Write ``(N, h, w, 3)`` uint8 frames as a looping GIF (atomically)."""
     from PIL import Image
 
-    from torchsss.fileio import atomic_write
+    from torchsss.io.files import atomic_write
 
     ims = [Image.fromarray(np.ascontiguousarray(f)) for f in frames_u8]
     with atomic_write(path, "wb") as fh:
@@ -638,7 +640,7 @@ class OnnxTransfer:
     """
 
     def __init__(self, path, threads: int | None = None):
-        from torchsss.export import ort_session, read_sidecar
+        from torchsss.deploy import ort_session, read_sidecar
 
         self.meta, self.path = read_sidecar(path)
         af = self.meta.get("atlas_file")
@@ -651,7 +653,7 @@ class OnnxTransfer:
     def __call__(self, flux) -> np.ndarray:
         """``(C, H, W)`` or ``(B, C, H, W)`` flux entering [W] -> exitance [W mm^-2], same
         shape; a wrong shape raises ``TorchSSSValueError`` naming the model's shape."""
-        from torchsss.export import run_onnx
+        from torchsss.deploy import run_onnx
 
         x = np.asarray(flux, np.float32)
         if x.ndim == 3:
@@ -672,7 +674,7 @@ def _rotate_z(v, angle: float, center) -> tuple:
 def orbit(light, atlas, n_frames: int) -> list:
     """``n_frames`` copies of ``light`` turned about the vertical (z) axis through the object's
     centre, one full turn (positions and directions rotate together)."""
-    c, _ = _bounds(atlas)
+    c, _ = atlas_bounds(atlas)
     out = []
     for k in range(int(n_frames)):
         a = 2 * math.pi * k / n_frames
@@ -693,7 +695,7 @@ def orbit(light, atlas, n_frames: int) -> list:
 def load_atlas_for_mesh(mesh_path, atlas_path=None, texture_size=None):
     """The texel grid for a mesh: ``atlas_path``, else ``atlas.npz`` next to the mesh, else
     the mesh's own UVs rasterized at ``texture_size`` (square only)."""
-    from torchsss.atlas import Atlas, build_atlas
+    from torchsss.geometry.atlas import Atlas, build_atlas
 
     fn = "load_atlas_for_mesh"
     mesh_path = Path(mesh_path)
@@ -706,7 +708,7 @@ def load_atlas_for_mesh(mesh_path, atlas_path=None, texture_size=None):
     if texture_size is None or texture_size[0] != texture_size[1]:
         raise RelightError(f"{fn}(): no atlas.npz next to {str(mesh_path)!r}; pass the atlas "
                            f"(--atlas) for texture size {texture_size}")
-    from torchsss.mesh import load_mesh
+    from torchsss.geometry.mesh import load_mesh
 
     mesh, _ = load_mesh(mesh_path)
     if getattr(getattr(mesh, "visual", None), "uv", None) is None:
@@ -722,7 +724,7 @@ def relight(model, atlas, light, out_dir, *, camera: Camera | None = None,
 
     Args:
         model: :class:`OnnxTransfer` (or any callable ``(B, C, H, W)`` flux -> exitance numpy).
-        atlas: the object's :class:`torchsss.atlas.Atlas` (its texel grid must be the model's).
+        atlas: the object's :class:`~torchsss.geometry.atlas.Atlas` (texel grid = the model's).
         light: a light (see :func:`illuminate`).
         out_dir: folder for the outputs (created).
         camera: default :func:`default_camera`.
@@ -743,8 +745,8 @@ def relight(model, atlas, light, out_dir, *, camera: Camera | None = None,
     Returns:
         the ``relight.json`` dict.
     """
-    from torchsss.fileio import write_json
-    from torchsss.io import write_exr, write_png_preview
+    from torchsss.io.exr import write_exr, write_png_preview
+    from torchsss.io.files import write_json
 
     fn = "relight"
     say = progress or (lambda s: None)
@@ -837,7 +839,7 @@ def _channel_names(wavelengths_nm, C: int) -> list[str]:
 def _write_png(path, u8: np.ndarray) -> None:
     from PIL import Image
 
-    from torchsss.fileio import atomic_write
+    from torchsss.io.files import atomic_write
 
     with atomic_write(path, "wb") as fh:
         Image.fromarray(np.ascontiguousarray(u8)).save(fh, format="PNG")

@@ -2,7 +2,7 @@
 
 The profile is what ``torchsss mc`` writes (or a measurement in the same format): annulus edges
 ``r_edges`` [mm], annulus averages ``Rd`` [mm^-2] and their standard errors ``Rd_stderr``. The
-model is compared through its own exact annulus averages (``torchsss.dipole.dipole_rd_annulus``),
+model is compared through its own exact annulus averages (``dipole.dipole_rd_annulus``),
 never through its value at the bin centre.
 
 The fit is weighted least squares in log space: with ``theta = (ln sigma_a, ln sigma_s')`` it
@@ -78,7 +78,7 @@ class ProfileFit:
 
 
 def _model_fn(model: str):
-    from torchsss.dipole import dipole_rd_annulus
+    from torchsss.physics.dipole import dipole_rd_annulus
 
     def f(r_lo, r_hi, sigma_a, sigma_s_prime, eta):
         return dipole_rd_annulus(r_lo, r_hi, sigma_a, sigma_s_prime, eta, model=model)
