@@ -11,6 +11,7 @@ clips, so :func:`rig.hdr.merge_brackets` can combine brackets.
 
 from __future__ import annotations
 
+import abc
 import math
 import threading
 import time
@@ -41,29 +42,33 @@ class Frame:
     saturation: float
 
 
-class Camera:
-    """The camera interface. Subclasses implement the five methods below."""
+class Camera(abc.ABC):
+    """The camera interface. Subclasses implement the five abstract methods below."""
 
     width: int
     height: int
     saturation: float
     exposure_range_ms: tuple[float, float] = (0.001, 60000.0)
 
+    @abc.abstractmethod
     def open(self) -> None:
-        raise NotImplementedError
+        """Connect to the camera and make it ready for :meth:`set_exposure` and :meth:`trigger`."""
 
+    @abc.abstractmethod
     def close(self) -> None:
-        raise NotImplementedError
+        """Release the camera (safe to call twice)."""
 
+    @abc.abstractmethod
     def set_exposure(self, exposure_ms: float) -> None:
-        raise NotImplementedError
+        """Use ``exposure_ms`` (within ``exposure_range_ms``) for the next trigger."""
 
+    @abc.abstractmethod
     def trigger(self) -> None:
-        raise NotImplementedError
+        """Start one exposure."""
 
+    @abc.abstractmethod
     def fetch(self, timeout_s: float) -> Frame:
         """The triggered frame; :class:`CameraTimeout` if none arrives within ``timeout_s``."""
-        raise NotImplementedError
 
     def grab(self, exposure_ms: float, timeout_s: float) -> Frame:
         self.set_exposure(exposure_ms)

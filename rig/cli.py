@@ -13,6 +13,8 @@ import signal
 import sys
 import time
 
+from torchsss._cli_errors import report_error
+
 from .errors import ConfigError, DeviceError, EmergencyStop, RigError, RigValueError
 
 #: Signals that stop the program like Ctrl-C: the laser is switched off, then it exits (130).
@@ -77,9 +79,9 @@ def cmd_emulate(args) -> int:
         print(f"turntable: {emu.turntable.port} -> {emu.turntable.pts}")
         print(f"scene:     {emu.scene.path}")
         if args.write_config:
-            from ._atomic import write_text_atomic
+            from torchsss.io.files import write_text
 
-            write_text_atomic(args.write_config, emu.config_text() + EXAMPLE_PLAN)
+            write_text(args.write_config, emu.config_text() + EXAMPLE_PLAN)
             print(f"config:    {args.write_config}")
         print("emulating; Ctrl-C to stop", flush=True)
         t_end = time.monotonic() + args.seconds if args.seconds else None
@@ -310,17 +312,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except (ConfigError, RigValueError, FileNotFoundError) as exc:
-        print(f"rig {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        return report_error("rig", args.command, exc, code=2)
     except DeviceError as exc:
-        print(f"rig {args.command}: device error: {exc}", file=sys.stderr)
-        return 1
+        return report_error("rig", args.command, exc, label="device error", code=1)
     except RigError as exc:
-        print(f"rig {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        return report_error("rig", args.command, exc, code=2)
     except OSError as exc:
-        print(f"rig {args.command}: error: {exc}", file=sys.stderr)
-        return 1
+        return report_error("rig", args.command, exc, code=1)
     except EmergencyStop as exc:
         print(f"\nrig {args.command}: EMERGENCY STOP from rig estop: "
               + ("ESTOP sent and acknowledged" if exc.confirmed else "ESTOP not acknowledged")

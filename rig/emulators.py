@@ -21,6 +21,7 @@ Faults (:class:`FaultInjector`), one-shot or at random rates per command:
 
 from __future__ import annotations
 
+import abc
 import collections
 import contextlib
 import errno
@@ -137,8 +138,12 @@ class FaultInjector:
         return bytes(b)
 
 
-class SerialEmulator:
-    """Base of the line-protocol emulators: pty, reader thread, reply cache, faults."""
+class SerialEmulator(abc.ABC):
+    """Base of the line-protocol emulators: pty, reader thread, reply cache, faults.
+
+    Subclasses implement :meth:`execute` (the device model) and may override :meth:`feed`,
+    :meth:`tick`, :meth:`status` and :meth:`warn`.
+    """
 
     name = "device"
     version = "RIG-EMU 1.0"
@@ -315,11 +320,11 @@ class SerialEmulator:
         # "lose": nothing is sent
 
     # -- device model (subclasses) ----------------------------------------------------------------
-    def feed(self, now: float) -> None:
-        """Called for every valid command (the projector's watchdog is fed here)."""
+    def feed(self, now: float) -> None:  # noqa: B027 - an optional hook, not abstract
+        """Called for every valid command (the projector's watchdog is fed here); no-op here."""
 
-    def tick(self, now: float) -> None:
-        """Called about every ``tick_s`` (motion, watchdog)."""
+    def tick(self, now: float) -> None:  # noqa: B027 - an optional hook, not abstract
+        """Called about every ``tick_s`` (motion, watchdog); no-op here."""
 
     def status(self) -> str:
         return "IDLE"
@@ -327,8 +332,9 @@ class SerialEmulator:
     def warn(self) -> str:
         return "--"
 
+    @abc.abstractmethod
     def execute(self, words: list[str]) -> tuple[bool, str]:
-        raise NotImplementedError
+        """Run one command (its words); ``(ok, reply data)``, ``ok`` False for a refusal."""
 
 
 class ProjectorEmulator(SerialEmulator):

@@ -9,7 +9,8 @@ import zlib
 import numpy as np
 import OpenEXR
 
-from ._atomic import atomic_path
+from torchsss.io.files import atomic_path
+
 from .errors import RigError
 
 FRAME_FORMAT = "rig-frame/1"

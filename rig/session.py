@@ -39,8 +39,9 @@ from pathlib import Path
 
 import numpy as np
 
+from torchsss.io.files import fsync_path, write_text
+
 from . import frames as frameio
-from ._atomic import fsync_path, write_text_atomic
 from ._runfile import RunFile, find_capture
 from .camera import EmulatedCamera, GenICamCamera
 from .config import RigConfig
@@ -449,7 +450,7 @@ class Session:
                     shutil.copy2(src, calib / Path(src).name)
                 except OSError as exc:
                     raise SessionError(f"cannot copy calibration file {src}: {exc}") from None
-            write_text_atomic(f / "rig.toml", self.cfg.text)
+            write_text(f / "rig.toml", self.cfg.text)
             c = self.cfg.camera
             meta = {"format": SESSION_FORMAT, "session_id": self.session_id,
                     "created_unix": f"{time.time():.6f}", "frames": len(self.plan),
@@ -458,7 +459,7 @@ class Session:
                     "camera": {"kind": c.kind, "width": c.width, "height": c.height},
                     "frame_channels": ["Y"], "units": "counts (linear)",
                     "manifest": "manifest.jsonl", "frames_per_dir": FRAMES_PER_DIR}
-            write_text_atomic(meta_path, json.dumps(meta, indent=2) + "\n")
+            write_text(meta_path, json.dumps(meta, indent=2) + "\n")
         self._lock_fd = os.open(f / "session.lock", os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -7,6 +7,7 @@ pseudo-terminals (the emulators) and the scripted transport of :mod:`rig.testing
 
 from __future__ import annotations
 
+import abc
 import errno
 import os
 import termios
@@ -20,24 +21,28 @@ class PortNotFound(FileNotFoundError):
         return str(self.strerror)
 
 
-class Transport:
+class Transport(abc.ABC):
     """Interface of a byte link. ``readline`` never raises on a timeout: it returns what came."""
 
+    @abc.abstractmethod
     def write(self, data: bytes) -> None:
-        raise NotImplementedError
+        """Send ``data`` (all of it)."""
 
+    @abc.abstractmethod
     def readline(self, timeout_s: float) -> bytes:
         """Bytes up to and including ``b"\\n"``, or fewer (maybe none) after ``timeout_s``."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def reset_input_buffer(self) -> None:
-        raise NotImplementedError
+        """Throw away every byte received and not yet read (stale replies)."""
 
+    @abc.abstractmethod
     def close(self) -> None:
-        raise NotImplementedError
+        """Close the link."""
 
+    @abc.abstractmethod
     def reopen(self) -> None:
-        raise NotImplementedError
+        """Close the link if open and open it again (after a disconnect)."""
 
     @property
     def name(self) -> str:

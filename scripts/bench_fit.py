@@ -2,7 +2,9 @@
 
 Fits three models to the same impulses with the same held-out laser positions and prints, for
 each, the held-out relative L2 error against the noiseless truth (per impulse over all valid
-texels, averaged), the recovered-map correlations with the truth and the fit time:
+texels, averaged; against the observation over observed texels when the data have no truth, and
+the output says which: ``holdout_rel_l2_truth`` is only set when a truth exists), the
+recovered-map correlations with the truth and the fit time:
 
 1. the best homogeneous dipole (one sigma_a, sigma_s' per channel and eta, through the same
    hierarchical operator, no learned corrections);
@@ -48,12 +50,16 @@ def run_one(name, ds, cfg, progress):
     train, hold = make_split(data, cfg.holdout_fraction, cfg.seed)
     res = fit(model, data, cfg, train=train, holdout=hold, build=build, progress=progress)
     truth = truth_maps(ds)
-    ho = res.holdout_eval["rel_l2_truth"] or res.holdout_eval["rel_l2_observed"]
+    ho_obs = res.holdout_eval["rel_l2_observed"]
+    ho_truth = res.holdout_eval["rel_l2_truth"]
     out = {
         "name": name,
-        "holdout_rel_l2_truth": sum(ho) / len(ho),
-        "holdout_rel_l2_truth_max": max(ho),
-        "holdout_rel_l2_observed": sum(res.holdout_eval["rel_l2_observed"]) / len(ho),
+        # against the noiseless truth (all valid texels) only when the data have one
+        "holdout_rel_l2_truth": sum(ho_truth) / len(ho_truth) if ho_truth else None,
+        "holdout_rel_l2_truth_max": max(ho_truth) if ho_truth else None,
+        # against the noisy observation (observed texels), always
+        "holdout_rel_l2_observed": sum(ho_obs) / len(ho_obs),
+        "holdout_rel_l2_observed_max": max(ho_obs),
         "fit_seconds": res.seconds,
         "build_seconds": build_s,
         "steps": res.steps,
@@ -107,27 +113,33 @@ def main(argv=None) -> int:
             write_report(res, data, args.report, dataset=ds)
     summary = {"data": str(root), "impulses": len(ds), "texture_size": list(ds.texture_size),
                "results": results}
+    # The targets are set against the truth; data without one are scored against the observation
+    # (noise included), and the summary says which.
+    has_truth = all(r["holdout_rel_l2_truth"] is not None for r in results.values())
+    ref = "truth" if has_truth else "observed"
+    key = f"holdout_rel_l2_{ref}"
+    summary["holdout_reference"] = ref
     if {"homogeneous", "full"} <= set(results):
         h, f = results["homogeneous"], results["full"]
+        summary["targets_measured_against"] = ref
         summary["targets"] = {
-            "full_le_5pct": f["holdout_rel_l2_truth"] <= 0.05,
-            "full_3x_below_homogeneous": 3 * f["holdout_rel_l2_truth"]
-            <= h["holdout_rel_l2_truth"],
+            "full_le_5pct": f[key] <= 0.05,
+            "full_3x_below_homogeneous": 3 * f[key] <= h[key],
             "full_fit_under_5_min": f["fit_seconds"] + f["build_seconds"] < 300,
         }
         if "prior" in results:
-            p = results["prior"]["holdout_rel_l2_truth"]
-            summary["targets"]["prior_between"] = (f["holdout_rel_l2_truth"] <= p
-                                                   <= h["holdout_rel_l2_truth"])
+            p = results["prior"][key]
+            summary["targets"]["prior_between"] = f[key] <= p <= h[key]
     if args.json:
         json.dump(summary, sys.stdout, indent=2)
         print()
         return 0
     print(f"data {root}: {len(ds)} impulses, texture {ds.texture_size[0]}x{ds.texture_size[1]}")
-    print(f"{'model':12s} {'held-out rel L2 (truth)':>24s} {'max':>7s} {'vs observed':>12s} "
+    label = f"held-out rel L2 ({ref})"
+    print(f"{'model':12s} {label:>27s} {'max':>7s} {'vs observed':>12s} "
           f"{'eta':>6s} {'fit s':>7s}")
     for name, r in results.items():
-        print(f"{name:12s} {r['holdout_rel_l2_truth']:24.4f} {r['holdout_rel_l2_truth_max']:7.3f} "
+        print(f"{name:12s} {r[key]:27.4f} {r[key + '_max']:7.3f} "
               f"{r['holdout_rel_l2_observed']:12.4f} {r['eta']:6.3f} "
               f"{r['fit_seconds'] + r['build_seconds']:7.1f}")
     for name, r in results.items():

@@ -3,7 +3,7 @@
 A homogeneous box (default 12 x 12 x 6 mm, sigma_a = 0.05, sigma_s' = 2.0 per mm, eta = 1.4) with
 a unit point source one reduced mean free path below the centre of its top face. The top-face
 exitance is compared with the exact Robin-boundary half-space solution (Hankel transform,
-:func:`torchsss.simulate.robin_halfspace_exitance`) averaged over each face, separately within
+:func:`torchsss.physics.robin.robin_halfspace_exitance`) averaged over each face, separately within
 2 mm of the source and from 2 to 5 mm; the dipole's own error against the exact solution is
 printed alongside. Two source placements: on a voxel corner (trilinear weights over 8 voxels)
 and at a voxel centre (one voxel), which brackets the near-field error.
@@ -24,7 +24,8 @@ import numpy as np
 import torch
 
 from torchsss.physics.dipole import dipole_rd
-from torchsss.simulate import DiffusionSolver, VoxelGrid, robin_halfspace_exitance
+from torchsss.physics.robin import robin_halfspace_exitance
+from torchsss.simulate import DiffusionSolver, VoxelGrid
 
 GX, GW = np.polynomial.legendre.leggauss(4)
 

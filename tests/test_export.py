@@ -1,4 +1,6 @@
-"""torchsss.deploy: ONNX export verified in onnxruntime, sidecar, and the exporter traps.
+"""torchsss.deploy: ONNX export verified in onnxruntime (deploy.onnx), the graph passes
+(deploy.graph_passes), the onnxruntime helpers (deploy.runtime), the sidecar (deploy.sidecar),
+and the exporter traps.
 
 The modules below use the op patterns the transfer model contract prescribes (NOTES.md): a
 global term through index buffers (index_select + scatter_add over repeated rows), a local term
@@ -360,7 +362,7 @@ class TestFrozenExport:
 
     @staticmethod
     def _model():
-        from test_transfer import make_model, plane_geometry
+        from model_fixtures import make_model, plane_geometry
 
         return make_model(plane_geometry(H=6, W=8, k=5, two_charts=True), split=1.01)
 
@@ -385,17 +387,19 @@ class TestFrozenExport:
             e_max, _ = relative_error(run_onnx(sess, E.float()), ref)
             assert e_max < 2e-6, (B, e_max)
 
-    def test_broken_frozen_form_is_caught(self, tmp_path):
-        model = self._model()
-        good = model.frozen
+    def test_broken_frozen_form_is_caught(self, tmp_path, monkeypatch):
+        import torchsss.deploy.onnx as deploy_onnx
 
-        def broken(dtype=torch.float32, **kw):
-            f = good(dtype, **kw)
+        model = self._model()
+        good = deploy_onnx.FrozenTransfer
+
+        def broken(model, dtype=torch.float32, **kw):
+            f = good(model, dtype, **kw)
             with torch.no_grad():
                 f.local_weight0.mul_(1.01)
             return f
 
-        model.frozen = broken
+        monkeypatch.setattr(deploy_onnx, "FrozenTransfer", broken)
         with pytest.raises(ParityError, match=r"must match torch"):
             export_onnx(model, tmp_path / "b.onnx")
         assert list(tmp_path.iterdir()) == []

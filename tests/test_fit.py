@@ -231,7 +231,7 @@ class TestCheckpoint:
     def test_tampered_checkpoint(self, tmp_path):
         _, path = self._fitted(tmp_path)
         raw = torch.load(path, weights_only=True)
-        raw["model"]["global_.prior.log_sigma_a"] += 0.1
+        raw["model"]["prior.log_sigma_a"] += 0.1
         torch.save(raw, path)
         with pytest.raises(F.CheckpointError, match=r"was modified after it was written"):
             F.load_model(path)

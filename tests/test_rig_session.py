@@ -382,9 +382,12 @@ class TestCLI:
         assert r.returncode == 0 and not emu.projector.estop
 
     def test_no_torch(self):
+        # rig shares torchsss's torch-free helpers (atomic writes, the CLI's error line) and
+        # nothing else of torchsss
         code = ("import sys, rig.cli, rig.session, rig.emulators, rig.camera, rig.hdr; "
                 "print(sorted(m for m in sys.modules if m.split('.')[0] in "
                 "('torch', 'torchsss')))")
         r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                            text=True, timeout=60)
-        assert r.returncode == 0 and r.stdout.strip() == "[]", r.stderr
+        allowed = ["torchsss", "torchsss._cli_errors", "torchsss.io", "torchsss.io.files"]
+        assert r.returncode == 0 and r.stdout.strip() == str(allowed), r.stderr

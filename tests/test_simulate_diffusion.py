@@ -12,13 +12,12 @@ from scipy.special import j0
 
 from torchsss._checks import TorchSSSValueError
 from torchsss.physics.dipole import dipole_rd
+from torchsss.physics.robin import robin_halfspace_exitance, robin_halfspace_total
 from torchsss.simulate import (
     DiffusionSolver,
     VoxelGrid,
     make_field,
     nested_dissection,
-    robin_halfspace_exitance,
-    robin_halfspace_total,
 )
 from torchsss.simulate.diffusion import boundary_A
 

@@ -2,12 +2,16 @@
 
 Messages read ``"<function>(): <arg> must <rule>; got <value>"`` (STYLE.md). Data-dependent checks
 (finiteness, sign) step aside while tracing, exporting or compiling; shape checks always run.
+:func:`check_edges` is the one validator of bin edges (``r_edges``, ``xy_edges``).
+
+The lowest stage: imports torch and numpy, never another module of torchsss.
 """
 
 from __future__ import annotations
 
 import functools
 
+import numpy as np
 import torch
 
 
@@ -120,3 +124,34 @@ def check_range(fn: str, name: str, x: torch.Tensor, lo: float, hi: float) -> No
 def check_choice(fn: str, name: str, value, choices) -> None:
     if value not in choices:
         raise TorchSSSValueError(f"{fn}(): {name} must be one of {list(choices)}; got {value!r}")
+
+
+def check_edges(fn: str, name: str, edges, *, nonneg: bool = False,
+                error: type[Exception] = TorchSSSValueError,
+                prefix: str | None = None) -> np.ndarray:
+    """Bin edges (e.g. ``r_edges`` [mm]): 1-D, at least 2, finite, strictly increasing.
+
+    Args:
+        fn, name: the function and argument named in the message.
+        edges: a sequence, array or tensor (detached and copied to the CPU).
+        nonneg: also require ``edges[0] >= 0`` (radii).
+        error: the exception type raised (a ValueError subclass, e.g. a file-format error).
+        prefix: replaces ``"<fn>(): "`` at the start of the message (``"<path>: "`` for a file).
+
+    Returns:
+        the edges as a float64 numpy array ``(B+1,)``.
+    """
+    pre = f"{fn}(): " if prefix is None else prefix
+    a = np.asarray(edges.detach().cpu() if isinstance(edges, torch.Tensor) else edges,
+                   dtype=np.float64)
+    if a.ndim != 1 or a.size < 2:
+        raise error(f"{pre}{name} must be 1-D with at least 2 edges; got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise error(f"{pre}{name} must be finite; got {a[~np.isfinite(a)][:3].tolist()}")
+    if not np.all(np.diff(a) > 0):
+        i = int(np.argmin(np.diff(a) > 0))
+        raise error(f"{pre}{name} must be strictly increasing; got {a[i]} at index {i} "
+                    f"followed by {a[i + 1]}")
+    if nonneg and a[0] < 0:
+        raise error(f"{pre}{name} must be >= 0; got {a[0]}")
+    return a

@@ -118,8 +118,8 @@ def run_demo(out_dir="demo_out", *, quick: bool = False, settings: DemoSettings 
     import torch
 
     from torchsss import render as R
-    from torchsss.cli.export import export_checkpoint
     from torchsss.data.dataset import ImpulseDataset
+    from torchsss.deploy import export_checkpoint
     from torchsss.fit import build_model, evaluate, fit, fit_dataset, load_impulses
     from torchsss.io.files import write_json
     from torchsss.simulate import ground_truth, simulate_dataset

@@ -17,6 +17,8 @@ import json
 import pkgutil
 import sys
 
+from torchsss._cli_errors import report_error
+
 
 class CLIError(Exception):
     """A user-facing error: printed as one line, exit status 2."""
@@ -71,11 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rc = args.func(args)
     except (CLIError, ValueError, OSError, KeyError) as exc:
-        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        if isinstance(exc, OSError) and exc.filename and str(exc.filename) not in str(msg):
-            msg = f"{exc.strerror or exc}: {exc.filename}"
-        print(f"torchsss {args.command}: error: {msg}", file=sys.stderr)
-        return 2
+        return report_error("torchsss", args.command, exc)
     except KeyboardInterrupt:
         print(f"torchsss {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -10,59 +9,13 @@ from pathlib import Path
 from torchsss.cli import CLIError, print_json
 
 
-def export_checkpoint(ckpt_path, out, *, mesh=None, atlas=None, tol=None, opset=None,
-                      fold: bool = True, copy_assets: bool = False, log=None):
-    """Export the model of a ``torchsss fit`` checkpoint; returns the ``ExportResult``.
-
-    The mesh and atlas default to the ones the checkpoint names (``ckpt["data"]``); with
-    ``copy_assets`` they are copied next to the model as ``NAME.mesh<ext>`` and
-    ``NAME.atlas.npz`` so the folder is self-contained.
-    """
-    from torchsss import deploy as X
-    from torchsss.fit import model_from_checkpoint, read_checkpoint
-
-    say = log or (lambda s: None)
-    ckpt = read_checkpoint(ckpt_path)
-    model = model_from_checkpoint(ckpt).eval()
-    data = ckpt.get("data") or {}
-    root = Path(data["root"]) if data.get("root") else None
-    if mesh is None and root is not None and data.get("mesh"):
-        mesh = root / data["mesh"]
-    if atlas is None and root is not None and data.get("atlas"):
-        atlas = root / data["atlas"]
-    mesh = Path(mesh) if mesh is not None and Path(mesh).is_file() else None
-    atlas = Path(atlas) if atlas is not None and Path(atlas).is_file() else None
-    out = Path(out)
-    if copy_assets:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        if mesh is not None:
-            dst = out.with_name(f"{out.stem}.mesh{mesh.suffix}")
-            shutil.copyfile(mesh, dst)
-            mesh = dst
-        if atlas is not None:
-            dst = out.with_name(f"{out.stem}.atlas.npz")
-            shutil.copyfile(atlas, dst)
-            atlas = dst
-    say(f"exporting {ckpt_path} ({model.channels} channels, {model.texture_size[0]}x"
-        f"{model.texture_size[1]} texels)")
-    kw = {}
-    if tol is not None:
-        kw["tol"] = tol
-    if opset is not None:
-        kw["opset"] = opset
-    return X.export_onnx(model, out, mesh=mesh, atlas=atlas,
-                         wavelengths_nm=data.get("wavelengths_nm"), fold=fold,
-                         metadata={"checkpoint": Path(ckpt_path).name,
-                                   "checkpoint_step": int(ckpt.get("step", 0)),
-                                   "fit_data_manifest_sha256": data.get("manifest_sha256")},
-                         **kw)
-
-
 def run(args) -> int:
     out = Path(args.out)
     if out.suffix != ".onnx":
         raise CLIError(f"--out must end in .onnx; got {args.out!r}")
     t0 = time.perf_counter()
+    from torchsss.deploy import export_checkpoint
+
     res = export_checkpoint(args.checkpoint, out, mesh=args.mesh, atlas=args.atlas,
                             tol=args.tol, opset=args.opset, fold=not args.no_fold,
                             copy_assets=args.copy_assets,

@@ -40,6 +40,7 @@ def run(args: argparse.Namespace) -> int:
 
     from torchsss.cli import CLIError, print_json
     from torchsss.fit import fit_dataset, load_config, split_path
+    from torchsss.fit.report import write_report
 
     out = Path(args.out)
     data = Path(args.data)
@@ -50,8 +51,9 @@ def run(args: argparse.Namespace) -> int:
     report = None
     if not args.no_report:
         report = Path(args.report) if args.report else out.with_name(out.stem + "_report")
-    res = fit_dataset(data, out, cfg, resume=args.resume, progress=not args.quiet,
-                      report_dir=report)
+    res = fit_dataset(data, out, cfg, resume=args.resume, progress=not args.quiet)
+    if report is not None:
+        write_report(res, res.data, report, dataset=res.dataset)
     hold = res.holdout_eval
 
     def mean(xs):

@@ -1,14 +1,15 @@
-"""Ship a transfer model out of torch: ONNX export that verifies itself, plus a JSON sidecar.
+"""Ship a transfer model out of torch: ONNX export that verifies itself in onnxruntime.
 
 The exported graph follows the transfer model contract (NOTES.md): input ``E`` ``(B, C, H, W)``
 float32, the flux entering per texel [W] (after the entry Fresnel term), output ``B`` of the same
 shape, the exitant radiant exitance per texel [W mm^-2]; the batch axis is dynamic.
 
 :func:`export_onnx` exports with the dynamo exporter (``torch.export``), opset 18 by default, the
-weights inside the ``.onnx`` (``external_data=False``: one file), then runs the graph in
-onnxruntime against eager torch on random inputs and on unit impulses. Only when the error is
-within tolerance are ``NAME.onnx`` and ``NAME.json`` renamed into place; otherwise
-:class:`ParityError` is raised and nothing is written under the final names.
+weights inside the ``.onnx`` (``external_data=False``: one file), rewrites the graph
+(:mod:`torchsss.deploy.graph_passes`), then runs it in onnxruntime against eager torch on random
+inputs and on unit impulses. Only when the error is within tolerance are ``NAME.onnx`` and
+``NAME.json`` (:mod:`torchsss.deploy.sidecar`) renamed into place; otherwise :class:`ParityError`
+is raised and nothing is written under the final names.
 
 Relative error measure (:func:`relative_error`): for every test input ``b`` and channel ``c``
 the largest absolute difference over the texels, divided by the peak magnitude of the torch output
@@ -18,6 +19,12 @@ peak of the whole sample is used (and 1 where that is zero too). The figure repo
 per texel, keeps the measure meaningful for impulse responses that fall to (near) zero far from
 the hit, where a per-texel ratio would be dominated by float32 round-off of tiny values. The
 relative L2 error ``||y_ort - y_torch||_2 / ||y_torch||_2`` over everything is reported too.
+
+Imports torch, numpy, onnx, onnxruntime, ``torchsss._checks``, ``torchsss.io.files``,
+``torchsss.model`` (to recognise a ``HierarchicalTransfer``) and the other deploy modules; any
+other module following the contract is read through its attributes (``texture_size``,
+``channels``, ``mask``, ``eta``). Never ``torchsss.fit``, ``torchsss.render``, ``torchsss.demo``
+or ``torchsss.cli``.
 """
 
 from __future__ import annotations
@@ -26,7 +33,6 @@ import contextlib
 import copy
 import datetime as _dt
 import io
-import json
 import os
 import shutil
 import tempfile
@@ -39,49 +45,28 @@ import numpy as np
 import torch
 
 from torchsss._checks import TorchSSSValueError
+from torchsss.deploy.frozen import FrozenTransfer
+from torchsss.deploy.graph_passes import bypass_batch_expand, fold_constants, narrow_indices
+from torchsss.deploy.runtime import ort_session, run_onnx
+from torchsss.deploy.sidecar import SIDECAR_FORMAT, SIDECAR_VERSION, UNITS, validate_sidecar
 from torchsss.io.files import sha256_file, write_json
+from torchsss.model import HierarchicalTransfer
 
 __all__ = [
-    "SIDECAR_FORMAT",
     "ExportError",
     "ParityError",
     "ExportResult",
     "export_onnx",
-    "fold_constants",
-    "narrow_indices",
-    "bypass_batch_expand",
     "relative_error",
     "parity_inputs",
-    "ort_session",
-    "run_onnx",
-    "read_sidecar",
-    "validate_sidecar",
 ]
 
-SIDECAR_FORMAT = "torchsss-transfer-onnx"
-SIDECAR_VERSION = 1
 INPUT_NAME = "E"
 OUTPUT_NAME = "B"
 DEFAULT_OPSET = 18
 DEFAULT_TOL = 1e-5
-UNITS = {"length": "mm", "flux": "W", "input": "W", "output": "W mm^-2"}
-_REQUIRED_KEYS = {
-    "format": str,
-    "version": int,
-    "onnx_file": str,
-    "onnx_sha256": str,
-    "input": dict,
-    "output": dict,
-    "texture_size": list,
-    "channels": int,
-    "wavelengths_nm": (list, type(None)),
-    "units": dict,
-    "mesh_file": (str, type(None)),
-    "mesh_sha256": (str, type(None)),
-    "torchsss_version": str,
-    "opset": int,
-    "parity": dict,
-}
+
+
 
 
 class ExportError(TorchSSSValueError):
@@ -185,127 +170,6 @@ def parity_inputs(shape, *, mask=None, n_random: int = 3, n_impulses: int = 8,
         out["impulse"] = imp.view(n_impulses, C, H, W)
     return out
 
-
-# ---------------------------------------------------------------------------------------------
-# onnxruntime
-
-
-def ort_session(path, threads: int | None = None):
-    """An onnxruntime ``InferenceSession`` on the CPU provider (``threads``: intra-op threads;
-    default: onnxruntime's choice)."""
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    if threads:
-        opts.intra_op_num_threads = int(threads)
-    opts.log_severity_level = 3
-    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
-
-
-def run_onnx(session, E) -> np.ndarray:
-    """Run an exported transfer model: ``E`` ``(B, C, H, W)`` flux entering [W] -> ``(B, C, H, W)``
-    exitant radiant exitance [W mm^-2] (float32 numpy).
-
-    The input's shape is checked against the graph's before running, so a wrong texture size or
-    channel count gives ``TorchSSSValueError`` naming both shapes rather than an onnxruntime
-    stack trace.
-    """
-    x = np.ascontiguousarray(
-        E.detach().cpu().numpy() if isinstance(E, torch.Tensor) else np.asarray(E),
-        dtype=np.float32)
-    inp = session.get_inputs()[0]
-    want = list(inp.shape)
-    if x.ndim != len(want) or any(isinstance(w, int) and w != s
-                                  for w, s in zip(want, x.shape, strict=True)):
-        shown = ["batch" if not isinstance(w, int) else w for w in want]
-        raise TorchSSSValueError(
-            f"run_onnx(): E must have shape ({', '.join(map(str, shown))}) (batch, channels, H, "
-            f"W texels) for this model; got {tuple(x.shape)}")
-    return session.run(None, {inp.name: x})[0]
-
-
-# ---------------------------------------------------------------------------------------------
-# sidecar
-
-
-def validate_sidecar(meta: dict, *, where: str = "sidecar") -> dict:
-    """Check a sidecar dict's keys and types; returns it. Raises ``TorchSSSValueError``."""
-    fn = "validate_sidecar"
-    if not isinstance(meta, dict):
-        raise TorchSSSValueError(f"{fn}(): {where} must be a JSON object; got "
-                                 f"{type(meta).__name__}")
-    missing = [k for k in _REQUIRED_KEYS if k not in meta]
-    if missing:
-        raise TorchSSSValueError(f"{fn}(): {where} must have keys {missing}; they are missing")
-    for k, t in _REQUIRED_KEYS.items():
-        if not isinstance(meta[k], t) or (t is int and isinstance(meta[k], bool)):
-            raise TorchSSSValueError(f"{fn}(): {where} key {k!r} must be "
-                                     f"{getattr(t, '__name__', t)}; got {meta[k]!r}")
-    if meta["format"] != SIDECAR_FORMAT:
-        raise TorchSSSValueError(f"{fn}(): {where} format must be {SIDECAR_FORMAT!r}; got "
-                                 f"{meta['format']!r}")
-    if meta["version"] != SIDECAR_VERSION:
-        raise TorchSSSValueError(f"{fn}(): {where} version must be {SIDECAR_VERSION}; got "
-                                 f"{meta['version']!r}")
-    ts = meta["texture_size"]
-    if len(ts) != 2 or not all(isinstance(v, int) and v > 0 for v in ts):
-        raise TorchSSSValueError(f"{fn}(): {where} texture_size must be [H, W] positive ints; "
-                                 f"got {ts!r}")
-    if meta["channels"] < 1:
-        raise TorchSSSValueError(f"{fn}(): {where} channels must be >= 1; got "
-                                 f"{meta['channels']!r}")
-    wl = meta["wavelengths_nm"]
-    if wl is not None and len(wl) != meta["channels"]:
-        raise TorchSSSValueError(f"{fn}(): {where} wavelengths_nm must have one entry per "
-                                 f"channel ({meta['channels']}); got {wl!r}")
-    for side in ("input", "output"):
-        s = meta[side]
-        if not isinstance(s.get("name"), str) or not isinstance(s.get("shape"), list):
-            raise TorchSSSValueError(f"{fn}(): {where} {side} must have 'name' and 'shape'; "
-                                     f"got {s!r}")
-        if s["shape"][1:] != [meta["channels"], *ts]:
-            raise TorchSSSValueError(f"{fn}(): {where} {side} shape must be [batch, "
-                                     f"{meta['channels']}, {ts[0]}, {ts[1]}]; got {s['shape']!r}")
-    p = meta["parity"]
-    for k in ("max_rel_err", "rel_l2_err", "tolerance"):
-        if not isinstance(p.get(k), (int, float)):
-            raise TorchSSSValueError(f"{fn}(): {where} parity must have a number {k!r}; got "
-                                     f"{p.get(k)!r}")
-    if not p["max_rel_err"] <= p["tolerance"]:
-        raise TorchSSSValueError(f"{fn}(): {where} parity max_rel_err must be <= tolerance "
-                                 f"{p['tolerance']}; got {p['max_rel_err']}")
-    return meta
-
-
-def read_sidecar(path, *, check_hash: bool = True) -> tuple[dict, Path]:
-    """Read and validate the sidecar of an exported model.
-
-    Args:
-        path: ``NAME.onnx`` or ``NAME.json``.
-        check_hash: also check that ``NAME.onnx``'s SHA-256 matches the sidecar.
-
-    Returns:
-        ``(sidecar dict, path of the .onnx)``.
-    """
-    fn = "read_sidecar"
-    p = Path(path)
-    js = p.with_suffix(".json")
-    if not js.is_file():
-        raise TorchSSSValueError(f"{fn}(): path must have a sidecar {str(js)!r} next to it; it "
-                                 f"does not exist")
-    try:
-        meta = json.loads(js.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise TorchSSSValueError(f"{fn}(): {str(js)!r} must be valid JSON; {exc}") from None
-    validate_sidecar(meta, where=repr(str(js)))
-    onnx_path = js.parent / meta["onnx_file"]
-    if not onnx_path.is_file():
-        raise TorchSSSValueError(f"{fn}(): the model {str(onnx_path)!r} named by {str(js)!r} "
-                                 f"must exist; it does not")
-    if check_hash and sha256_file(onnx_path) != meta["onnx_sha256"]:
-        raise TorchSSSValueError(f"{fn}(): {str(onnx_path)!r} must match the onnx_sha256 in "
-                                 f"{str(js)!r}; the file has changed since export")
-    return meta, onnx_path
 
 
 # ---------------------------------------------------------------------------------------------
@@ -415,178 +279,6 @@ def _check_single_file(tmpdir: Path, name: str) -> None:
     onnx.checker.check_model(str(tmpdir / name))
 
 
-def fold_constants(model_proto):
-    """Evaluate, once, every node of an ONNX graph that does not depend on the graph's inputs.
-
-    The transfer model derives its kernels and throughputs from its parameters (dipole prior
-    times learned residuals) inside ``forward``; exported as is, a runtime recomputes them on
-    every call unless its own constant folding catches all of them (onnxruntime does not fold
-    ``CastLike``). Here the input-independent part runs once in onnxruntime and its results
-    become initializers, so the shipped graph holds only the ops applied to ``E``. Nodes with
-    subgraphs are left alone.
-
-    Returns:
-        ``(new ModelProto, number of nodes folded)``.
-    """
-    import onnx
-    import onnxruntime as ort
-    from onnx import helper, numpy_helper
-
-    g = model_proto.graph
-    dynamic = {i.name for i in g.input}
-    static_nodes, dynamic_nodes = [], []
-    for n in g.node:
-        has_graph = any(a.type in (onnx.AttributeProto.GRAPH, onnx.AttributeProto.GRAPHS)
-                        for a in n.attribute)
-        if has_graph or any(i in dynamic for i in n.input if i):
-            dynamic_nodes.append(n)
-            dynamic.update(o for o in n.output if o)
-        else:
-            static_nodes.append(n)
-    if not static_nodes:
-        return model_proto, 0
-    static_out = {o for n in static_nodes for o in n.output if o}
-    need: list[str] = []
-    for name in [i for n in dynamic_nodes for i in n.input] + [o.name for o in g.output]:
-        if name in static_out and name not in need:
-            need.append(name)
-    vals = []
-    if need:
-        sub = helper.make_graph(static_nodes, "fold", [],
-                                [helper.make_empty_tensor_value_info(n) for n in need],
-                                initializer=list(g.initializer))
-        subm = helper.make_model(sub, opset_imports=model_proto.opset_import,
-                                 ir_version=model_proto.ir_version)
-        opts = ort.SessionOptions()
-        opts.log_severity_level = 3
-        sess = ort.InferenceSession(subm.SerializeToString(), opts,
-                                    providers=["CPUExecutionProvider"])
-        vals = sess.run(need, {})
-    used = {i for n in dynamic_nodes for i in n.input} | {o.name for o in g.output}
-    for n in dynamic_nodes:  # names read inside subgraphs (If branches) stay too
-        for a in n.attribute:
-            for sg in ([a.g] if a.type == onnx.AttributeProto.GRAPH else list(a.graphs)):
-                used.update(i for sn in sg.node for i in sn.input)
-    inits = [t for t in g.initializer if t.name in used]
-    inits += [numpy_helper.from_array(np.asarray(v), name) for name, v in zip(need, vals,
-                                                                               strict=True)]
-    ng = helper.make_graph(dynamic_nodes, g.name, list(g.input), list(g.output),
-                           initializer=inits)
-    nm = helper.make_model(ng, opset_imports=model_proto.opset_import,
-                           ir_version=model_proto.ir_version)
-    nm.producer_name, nm.producer_version = model_proto.producer_name, \
-        model_proto.producer_version
-    return nm, len(static_nodes)
-
-
-_INDEX_INPUT = {"Gather": 1, "GatherElements": 1, "ScatterElements": 1}
-
-
-def narrow_indices(model_proto):
-    """Store int64 index buffers of ``Gather``/``GatherElements``/``ScatterElements`` as int32.
-
-    torch writes every index as int64; onnxruntime takes int32 indices for these ops and reads
-    half the bytes. An int64 initializer is narrowed when all its values fit in int32 and every
-    use is the indices input of one of those ops, directly or through ``Expand``/``Reshape``
-    (whose outputs in turn are used only so).
-
-    Returns:
-        ``(ModelProto, number of initializers narrowed)`` (the proto is changed in place).
-    """
-    from onnx import TensorProto, numpy_helper
-
-    g = model_proto.graph
-    consumers: dict[str, list] = {}
-    for n in g.node:
-        for k, i in enumerate(n.input):
-            consumers.setdefault(i, []).append((n, k))
-    graph_out = {o.name for o in g.output}
-
-    def index_only(name: str, depth: int = 0) -> bool:
-        uses = consumers.get(name, [])
-        if not uses or name in graph_out or depth > 4:
-            return False
-        for n, k in uses:
-            if _INDEX_INPUT.get(n.op_type) == k:
-                continue
-            if n.op_type in ("Expand", "Reshape") and k == 0 and index_only(n.output[0],
-                                                                            depth + 1):
-                continue
-            return False
-        return True
-
-    count = 0
-    for i, t in enumerate(g.initializer):
-        if t.data_type != TensorProto.INT64 or not index_only(t.name):
-            continue
-        a = numpy_helper.to_array(t)
-        if a.size and (a.min() < -(2**31) or a.max() >= 2**31):
-            continue
-        g.initializer[i].CopyFrom(numpy_helper.from_array(a.astype(np.int32), t.name))
-        count += 1
-    if count:
-        # value_info entries of the narrowed tensors (and the Expand/Reshape outputs) are stale
-        del g.value_info[:]
-    return model_proto, count
-
-
-def bypass_batch_expand(model_proto):
-    """Skip the per-call copy of index buffers broadcast to the batch when the batch is 1.
-
-    ``torch.gather`` over a fixed index buffer exports as ``GatherElements(x,
-    Expand(index, shape))``: onnxruntime then copies the whole buffer on every call (for the
-    frozen transfer model at 1024^2 about a third of the run time). Each such pair whose index
-    is an initializer becomes ``If(batch == 1, GatherElements(x, index),
-    GatherElements(x, Expand(index, shape)))`` -- the same values, with no copy in the common
-    single-frame case.
-
-    Returns:
-        ``(ModelProto, number of gathers rewritten)`` (the proto is changed in place).
-    """
-    from onnx import TensorProto, helper
-
-    g = model_proto.graph
-    inits = {t.name for t in g.initializer}
-    consumers: dict[str, list] = {}
-    for n in g.node:
-        for i in n.input:
-            consumers.setdefault(i, []).append(n)
-    producer = {o: n for n in g.node for o in n.output}
-    x_in = g.input[0].name
-    pre = [helper.make_node("Shape", [x_in], ["_bx_shape"], start=0, end=1),
-           helper.make_node("Constant", [], ["_bx_one"],
-                            value=helper.make_tensor("_bx_one_v", TensorProto.INT64, [1], [1])),
-           helper.make_node("Equal", ["_bx_shape", "_bx_one"], ["_bx_eq"]),
-           helper.make_node("Squeeze", ["_bx_eq"], ["_bx_cond"])]
-    new_nodes, moved = [], set()
-    for n in g.node:
-        ex = producer.get(n.input[1]) if n.op_type == "GatherElements" else None
-        if (ex is None or ex.op_type != "Expand" or ex.input[0] not in inits
-                or len(consumers.get(ex.output[0], [])) != 1):
-            new_nodes.append(n)
-            continue
-        out = n.output[0]
-        attrs = list(n.attribute)
-        g1 = helper.make_graph([helper.make_node("GatherElements", [n.input[0], ex.input[0]],
-                                                 [out + "_b1"])], f"{n.name}_b1", [],
-                               [helper.make_empty_tensor_value_info(out + "_b1")])
-        g1.node[0].attribute.extend(attrs)
-        gn = helper.make_graph([helper.make_node("GatherElements", [n.input[0], ex.output[0]],
-                                                 [out + "_bn"])], f"{n.name}_bn", [],
-                               [helper.make_empty_tensor_value_info(out + "_bn")])
-        gn.node[0].attribute.extend(attrs)
-        # the Expand moves into the else branch (it reads outer-scope names)
-        gn.node.insert(0, ex)
-        new_nodes.append(helper.make_node("If", ["_bx_cond"], [out], then_branch=g1,
-                                          else_branch=gn, name=f"{n.name}_if"))
-        moved.add(ex.output[0])
-    if moved:
-        keep = [n for n in new_nodes if not (n.op_type == "Expand" and n.output[0] in moved)]
-        del g.node[:]
-        g.node.extend(pre + keep)
-    return model_proto, len(moved)
-
-
 def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor | None = None,
                 texture_size=None, channels: int | None = None, wavelengths_nm=None,
                 mesh=None, atlas=None, mask=None, eta: float | None = None,
@@ -620,10 +312,10 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
             batches of those sizes plus one batch-1 input, which exercises the dynamic batch axis.
         exporter: ``"dynamo"`` (``torch.export``; the default and the supported path) or
             ``"torchscript"`` (the legacy tracer, kept so its known failures can be tested).
-        freeze: when the model has a ``frozen()`` method (``HierarchicalTransfer``), export
-            ``model.frozen()`` (every parameter-derived weight evaluated once into buffers, see
-            ``torchsss.model.FrozenTransfer``) instead of the live forward; the parity check
-            still compares onnxruntime with the *live* model.
+        freeze: when the model is a ``HierarchicalTransfer``, export its inference form
+            ``FrozenTransfer(model)`` (every parameter-derived weight evaluated once into
+            buffers, see :class:`torchsss.deploy.frozen.FrozenTransfer`) instead of the live
+            forward; the parity check still compares onnxruntime with the *live* model.
         fold: evaluate the input-independent part of the graph once (see
             :func:`fold_constants`); the parity check runs on the folded graph. Default
             (``None``): fold unless the model was frozen (a frozen graph has nothing to fold).
@@ -684,9 +376,9 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
 
     m = copy.deepcopy(model).float().eval()
     frozen = None
-    if freeze and callable(getattr(m, "frozen", None)):
+    if freeze and isinstance(m, HierarchicalTransfer):
         with torch.no_grad():
-            frozen = m.frozen(torch.float32).eval()
+            frozen = FrozenTransfer(m, torch.float32).eval()
     if fold is None or frozen is not None:
         fold = frozen is None  # a frozen graph has nothing to fold
     graph_model = m if frozen is None else frozen
@@ -803,10 +495,7 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
             sidecar["metadata"] = metadata
         validate_sidecar(sidecar)
         js = out.with_suffix(".json")
-        write_json(tmpdir / js.name, sidecar)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmpdir / js.name, 0o666 & ~umask)  # mkstemp makes 0600; a sidecar is public
+        write_json(tmpdir / js.name, sidecar)  # created 0o666 & ~umask, like any open()
         # the .onnx first, then its sidecar: a sidecar never names a model that is not there
         os.replace(tmp_onnx, out)
         os.replace(tmpdir / js.name, js)

@@ -11,6 +11,10 @@
   and the radial profile (value against 3D distance from the hit);
 - ``maps.png``: recovered maps beside the truth maps, and a scatter of one against the other;
 - ``per_impulse.png``: per-impulse errors, training and held-out.
+
+The fit returns its result and writes no report; the caller (``torchsss fit``, the benchmark)
+calls ``write_report``. Imports ``torchsss.fit.evaluate`` and ``torchsss.io`` only: never the
+fit loop, the checkpoints or the CLI (the result and the data are duck-typed).
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from torchsss.fit.evaluate import evaluate, predict
 from torchsss.io.files import atomic_write, write_json
 
 __all__ = ["write_report", "truth_maps", "map_correlations"]
@@ -95,14 +100,12 @@ def _save_fig(fig, path: Path) -> None:
 
 
 def write_report(result, data, out_dir, dataset=None, max_hits: int = 3) -> dict:
-    """Write the report of ``result`` (``torchsss.fit.FitResult``) on ``data`` (``ImpulseData``)
-    to ``out_dir``; returns the JSON document."""
+    """Write the report of ``result`` (``torchsss.fit.FitResult``) on ``data`` (``ImpulseData``,
+    ``result.data`` when ``fit`` made it) to ``out_dir``; returns the JSON document."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from torchsss.fit import evaluate, predict
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,11 @@
 """Atomic file writes and file digests: nothing is ever left half-written under its final name.
 
-Torch-free and importing nothing of torchsss, so ``rig`` (which must not need torch) uses it too.
+The one implementation of atomic writes for torchsss and ``rig``: :func:`atomic_path` (yields a
+temporary path, for writers that write by name) and :func:`atomic_write` (yields an open file,
+built on it), plus :func:`write_json`, :func:`write_text`, :func:`fsync_path`, the process umask
+(:func:`current_umask`) and :func:`sha256_file`.
+
+Must not import torch, numpy or anything of torchsss: ``rig`` (which never needs torch) imports it.
 """
 
 from __future__ import annotations
@@ -9,9 +14,14 @@ import contextlib
 import hashlib
 import json
 import os
-import tempfile
+import secrets
 import threading
 from pathlib import Path
+
+__all__ = [
+    "atomic_path", "atomic_write", "current_umask", "fsync_path", "sha256_file", "write_json",
+    "write_text",
+]
 
 _UMASK_LOCK = threading.Lock()
 
@@ -36,49 +46,103 @@ def current_umask() -> int:
     return old
 
 
+def fsync_path(path: str | os.PathLike, directory: bool = False) -> None:
+    """Flush a file's data (or, with ``directory``, a folder's entries) to disk by its path."""
+    fd = os.open(str(path), os.O_RDONLY | (os.O_DIRECTORY if directory else 0))
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _create_temp(folder: Path, name: str, suffix: str) -> Path:
+    # O_EXCL with mode 0o666: the kernel applies the umask (and a folder's default ACL) exactly
+    # as for an ordinary open(path, "w"), so the final file needs no chmod (mkstemp gives 0o600).
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
+    for _ in range(100):
+        tmp = folder / f".{name}.{secrets.token_hex(4)}.tmp{suffix}"
+        try:
+            os.close(os.open(tmp, flags, 0o666))
+        except FileExistsError:
+            continue
+        return tmp
+    raise FileExistsError(f"atomic_path(): no free temporary name for {name} in {folder}")
+
+
 @contextlib.contextmanager
-def atomic_write(path, mode: str = "wb", suffix: str | None = None):
-    """Open a temporary file next to ``path``; on success fsync and rename it over ``path``.
+def atomic_path(path: str | os.PathLike, *, suffix: str | None = None,
+                tmp_dir: str | os.PathLike | None = None, fsync: bool = True,
+                fsync_dir: bool = True):
+    """Yield a temporary path (``str``) to write; on success it is renamed over ``path``.
 
-    On any exception the temporary file is removed and ``path`` is untouched. ``suffix`` keeps the
-    temporary file's extension (some writers choose their format from it). The file gets the
-    permissions an ordinary ``open(path, "w")`` would give it (``0o666 & ~umask``), not
-    ``mkstemp``'s private ``0o600``.
+    The temporary file is created empty, named ``.<name>.<random>.tmp<suffix>`` (a reader can
+    recognise what a killed writer left by the ``.<name>.`` prefix) in ``tmp_dir`` (which must be
+    on the same file system) or next to ``path``, whose folder is created if missing. It has the
+    permissions an ordinary ``open(path, "w")`` would give (``0o666 & ~umask``). On any exception
+    it is removed and ``path`` is untouched.
 
-    Yields:
-        the temporary path (``str``) when ``mode`` is ``None`` (for libraries that write by name),
-        else an open file object.
+    Args:
+        path: the final file.
+        suffix: the temporary file's extension (default: ``path``'s; some writers choose their
+            format from it).
+        tmp_dir: folder for the temporary file (default: ``path``'s folder).
+        fsync: flush the data to disk before the rename.
+        fsync_dir: with ``fsync``, flush ``path``'s folder entry after the rename too (a caller
+            that writes many files into one folder may pass False and :func:`fsync_path` the
+            folder once).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    suf = suffix if suffix is not None else path.suffix
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{suf}", dir=path.parent)
+    folder = Path(tmp_dir) if tmp_dir is not None else path.parent
+    tmp = _create_temp(folder, path.name, suffix if suffix is not None else path.suffix)
     try:
-        if mode is None:
-            os.close(fd)
-            yield tmp
-        else:
-            with os.fdopen(fd, mode) as f:
-                yield f
-                f.flush()
-                os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~current_umask())
+        yield str(tmp)
+        if fsync:
+            fsync_path(tmp)
         os.replace(tmp, path)
         tmp = None
+        if fsync and fsync_dir:
+            fsync_path(path.parent, directory=True)
     finally:
         if tmp is not None:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
 
 
-def write_json(path, obj, indent: int = 2) -> None:
-    """Write ``obj`` as JSON atomically."""
+@contextlib.contextmanager
+def atomic_write(path: str | os.PathLike, mode: str | None = "wb", suffix: str | None = None, *,
+                 encoding: str | None = None, tmp_dir: str | os.PathLike | None = None,
+                 fsync: bool = True, fsync_dir: bool = True):
+    """:func:`atomic_path` with the temporary file opened in ``mode`` (``"wb"`` or ``"w"``).
+
+    Yields:
+        an open file object (text files in ``encoding``, default the locale's, as ``open``), or
+        the temporary path (``str``) when ``mode`` is ``None`` (for libraries that write by
+        name). The other options as for :func:`atomic_path`.
+    """
+    with atomic_path(path, suffix=suffix, tmp_dir=tmp_dir, fsync=fsync,
+                     fsync_dir=fsync_dir) as tmp:
+        if mode is None:
+            yield tmp
+        else:
+            with open(tmp, mode, encoding=encoding) as f:
+                yield f
+
+
+def write_json(path: str | os.PathLike, obj, indent: int = 2) -> None:
+    """Write ``obj`` as JSON atomically (one trailing newline)."""
     with atomic_write(path, "w") as f:
         json.dump(obj, f, indent=indent)
         f.write("\n")
 
 
-def sha256_file(path) -> str:
+def write_text(path: str | os.PathLike, text: str, *, fsync: bool = True) -> None:
+    """Write ``text`` (UTF-8) atomically."""
+    with atomic_write(path, "w", encoding="utf-8", fsync=fsync) as f:
+        f.write(text)
+
+
+def sha256_file(path: str | os.PathLike) -> str:
     """Hex SHA-256 of a file's bytes (read in 1 MiB blocks)."""
     h = hashlib.sha256()
     with open(path, "rb") as fh:

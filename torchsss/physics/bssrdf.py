@@ -46,7 +46,7 @@ from torchsss.physics.dipole import (
     DipoleRd,
     profile_function,
 )
-from torchsss.physics.optics import _fresnel_r
+from torchsss.physics.optics import fresnel_reflectance_unchecked
 
 __all__ = ["diffuse_bssrdf", "DiffuseBSSRDF", "henyey_greenstein", "single_scattering_brdf",
            "JensenBSSRDF"]
@@ -128,7 +128,8 @@ def single_scattering_brdf(w_i, w_o, n, sigma_a, sigma_s, g, eta) -> torch.Tenso
     t_i = _refracted_direction(w_i, n, eta, mu_i)
     t_o = _refracted_direction(w_o, n, eta, mu_o)
     cos_phase = (-_dot(t_i, t_o)).clamp(-1.0, 1.0)
-    ft = (1.0 - _fresnel_r(cos_i, eta)) * (1.0 - _fresnel_r(cos_o, eta))
+    fr = fresnel_reflectance_unchecked
+    ft = (1.0 - fr(cos_i, eta)) * (1.0 - fr(cos_o, eta))
     p = henyey_greenstein(cos_phase, g)
     # f = alpha F_t F_t p / (eta^2 (mu_i' + mu_o'))
     geom = (ft * p / (eta * eta * (mu_i + mu_o))).unsqueeze(-1)
@@ -164,8 +165,8 @@ def _diffuse(fn, x_i, n_i, w_i, x_o, n_o, w_o, profile, eta) -> torch.Tensor:
     cos_i = _dot(w_i, n_i).clamp(0.0, 1.0).unsqueeze(-1)
     cos_o = _dot(w_o, n_o).clamp(0.0, 1.0).unsqueeze(-1)
     # F_t at entry and exit; nothing crosses a surface from below it
-    ft_i = (1.0 - _fresnel_r(cos_i, eta)) * (cos_i > 0)
-    ft_o = (1.0 - _fresnel_r(cos_o, eta)) * (cos_o > 0)
+    ft_i = (1.0 - fresnel_reflectance_unchecked(cos_i, eta)) * (cos_i > 0)
+    ft_o = (1.0 - fresnel_reflectance_unchecked(cos_o, eta)) * (cos_o > 0)
     return ft_i * profile(r, eta) * ft_o / torch.pi
 
 

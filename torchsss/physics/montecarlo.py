@@ -45,7 +45,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 import torch
 
-from torchsss._checks import TorchSSSValueError
+from torchsss._checks import TorchSSSValueError, check_edges
 
 __all__ = [
     "MCResult",
@@ -216,20 +216,6 @@ def _num(fn: str, name: str, v, lo=None, hi=None, lo_open=False, hi_open=False) 
         op = "<" if hi_open else "<="
         raise TorchSSSValueError(f"{fn}(): {name} must be {op} {hi}; got {v!r}")
     return x
-
-
-def _edges(fn: str, name: str, e) -> np.ndarray:
-    a = np.asarray(e.detach().cpu() if isinstance(e, torch.Tensor) else e, dtype=np.float64)
-    if a.ndim != 1 or a.size < 2:
-        raise TorchSSSValueError(f"{fn}(): {name} must be 1-D with at least 2 edges; got shape "
-                                 f"{a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise TorchSSSValueError(f"{fn}(): {name} must be finite; got {a[~np.isfinite(a)][:3]}")
-    if not np.all(np.diff(a) > 0):
-        i = int(np.argmin(np.diff(a) > 0))
-        raise TorchSSSValueError(f"{fn}(): {name} must be strictly increasing; got "
-                                 f"{a[i]} followed by {a[i + 1]}")
-    return a
 
 
 # ------------------------------------------------------------------------------------------
@@ -423,15 +409,13 @@ def _simulate(fn, sigma_a, sigma_s, g, eta, thickness, photons, r_edges, theta, 
                                  f"{dtype}")
     if r_edges is None:
         r_edges = default_r_edges(sigma_a, sigma_s, g)
-    r_edges_np = _edges(fn, "r_edges", r_edges)
-    if r_edges_np[0] < 0:
-        raise TorchSSSValueError(f"{fn}(): r_edges must be >= 0; got {r_edges_np[0]}")
+    r_edges_np = check_edges(fn, "r_edges", r_edges, nonneg=True)
     if xy_edges is not None:
         if isinstance(xy_edges, (tuple, list)) and len(xy_edges) == 2 and np.ndim(xy_edges[0]) == 1:
-            x_edges_np = _edges(fn, "xy_edges[0]", xy_edges[0])
-            y_edges_np = _edges(fn, "xy_edges[1]", xy_edges[1])
+            x_edges_np = check_edges(fn, "xy_edges[0]", xy_edges[0])
+            y_edges_np = check_edges(fn, "xy_edges[1]", xy_edges[1])
         else:
-            x_edges_np = y_edges_np = _edges(fn, "xy_edges", xy_edges)
+            x_edges_np = y_edges_np = check_edges(fn, "xy_edges", xy_edges)
     device = torch.device(device) if device is not None else torch.device("cpu")
 
     t0 = time.perf_counter()

@@ -36,6 +36,7 @@ from torchsss._checks import (
 )
 
 __all__ = [
+    "fresnel_reflectance_unchecked",
     "fresnel_reflectance",
     "fresnel_transmittance",
     "fresnel_moment",
@@ -51,8 +52,9 @@ _METHODS = ("polynomial", "exact")
 _POLY_RANGE = (1.0, 3.0)
 
 
-def _fresnel_r(cos_i: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
-    """Unchecked exact unpolarized Fresnel reflectance, safe (no NaN) for every input."""
+def fresnel_reflectance_unchecked(cos_i: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
+    """Exact unpolarized Fresnel reflectance without argument checks (for callers that have
+    validated or broadcast their inputs, e.g. inside a traced BSSRDF); no NaN for any input."""
     # Snell: sin^2(theta_t) = (1 - cos^2(theta_i)) / eta^2
     sin2_t = (1.0 - cos_i * cos_i) / (eta * eta)
     arg = 1.0 - sin2_t
@@ -92,13 +94,13 @@ def fresnel_reflectance(cos_theta_i, eta) -> torch.Tensor:
         incidence.
     """
     c, e = _prepare("fresnel_reflectance", cos_theta_i, eta)
-    return _fresnel_r(c, e)
+    return fresnel_reflectance_unchecked(c, e)
 
 
 def fresnel_transmittance(cos_theta_i, eta) -> torch.Tensor:
     """Exact unpolarized dielectric Fresnel transmittance F_t = 1 - F_r (same arguments)."""
     c, e = _prepare("fresnel_transmittance", cos_theta_i, eta)
-    return 1.0 - _fresnel_r(c, e)
+    return 1.0 - fresnel_reflectance_unchecked(c, e)
 
 
 # --------------------------------------------------------------------------------------------
@@ -139,7 +141,7 @@ def _moment_dense_side(eta: torch.Tensor, i: int) -> torch.Tensor:
     # (double where: mu_c^(i+1) has an infinite derivative at eta = 1 for i = 0)
     tir = torch.where(pos, torch.where(pos, mu_c2, 1.0) ** ((i + 1) / 2.0), 0.0) / (i + 1)
     mu = torch.sqrt(1.0 - (1.0 - x * x) / (e * e))
-    integrand = _fresnel_r(x, e) * mu ** (i - 1) * x
+    integrand = fresnel_reflectance_unchecked(x, e) * mu ** (i - 1) * x
     return tir + (integrand * w).sum(-1) / (eta * eta)
 
 
@@ -147,7 +149,7 @@ def _moment_thin_side(eta_dense: torch.Tensor, i: int) -> torch.Tensor:
     """C_i for light in the thinner medium (no TIR): int_0^1 F_r(mu; eta_dense) mu^i dmu."""
     x, w = _quad_nodes(eta_dense)
     e = eta_dense.unsqueeze(-1)
-    return (_fresnel_r(x, e) * x**i * w).sum(-1)
+    return (fresnel_reflectance_unchecked(x, e) * x**i * w).sum(-1)
 
 
 def _moment_exact(eta: torch.Tensor, i: int, internal: bool) -> torch.Tensor:

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from torchsss._checks import TorchSSSValueError
+from torchsss._checks import TorchSSSValueError, check_edges
 
 __all__ = ["ProfileFit", "ProfileFileError", "fit_profile", "load_profile", "MODELS"]
 
@@ -199,19 +199,9 @@ def fit_profile(r_edges, Rd, Rd_stderr, eta: float, model: str = "dipole", *,
 
 
 def _validate(pre, r_edges, Rd, Rd_stderr, err):
-    e = np.asarray(r_edges, dtype=np.float64)
     rd = np.asarray(Rd, dtype=np.float64)
     se = np.asarray(Rd_stderr, dtype=np.float64)
-    if e.ndim != 1 or e.size < 2:
-        raise err(f"{pre}r_edges must be 1-D with at least 2 edges; got shape {e.shape}")
-    if not np.all(np.isfinite(e)):
-        raise err(f"{pre}r_edges must be finite; got {e[~np.isfinite(e)][:3].tolist()}")
-    if not np.all(np.diff(e) > 0):
-        i = int(np.argmin(np.diff(e) > 0))
-        raise err(f"{pre}r_edges must be strictly increasing; got {e[i]} at index {i} "
-                  f"followed by {e[i + 1]}")
-    if e[0] < 0:
-        raise err(f"{pre}r_edges must be >= 0; got {e[0]}")
+    e = check_edges("", "r_edges", r_edges, nonneg=True, error=err, prefix=pre)
     if rd.ndim not in (1, 2) or rd.shape[-1] != e.size - 1:
         raise err(f"{pre}Rd must have shape (B,) or (C, B) with B = len(r_edges) - 1 = "
                   f"{e.size - 1}; got {rd.shape}")

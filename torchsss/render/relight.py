@@ -32,31 +32,31 @@ The chain, per spectral channel ``c`` (units: mm, W, sr):
    interpolation of the atlas UVs) is looked up in the texel grid by bilinear interpolation over
    valid texels only (gutters never leak in).
 
+The lights are :mod:`torchsss.render.lights`, the camera :mod:`torchsss.render.camera`, the
+model in onnxruntime :mod:`torchsss.render.runtime`; this module holds the chain that joins them
+(:func:`illuminate`, :func:`entering_flux`, :func:`view`, :func:`render`, :func:`relight`) and the
+image writing.
+
 Everything here is numpy + trimesh + onnxruntime; torch is used only for the Fresnel functions of
-:mod:`torchsss.physics.optics` (plain tensor math), never to run the model.
+:mod:`torchsss.physics.optics` (plain tensor math), never to run the model. Imports
+``torchsss.physics``, ``torchsss.geometry``, ``torchsss.io`` and the other render modules; never
+``torchsss.demo`` or ``torchsss.cli``.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 
-from torchsss._checks import TorchSSSValueError
+from torchsss.render.camera import Camera, CameraView
+from torchsss.render.lights import Illumination, LaserSpot, PointLight, ProjectedPattern, SpotLight
+from torchsss.render.vectors import RelightError, look_at_frame, per_channel, unit_vector, vec3
 
 __all__ = [
-    "PointLight",
-    "SpotLight",
-    "LaserSpot",
-    "ProjectedPattern",
-    "Illumination",
-    "Camera",
-    "CameraView",
-    "OnnxTransfer",
-    "make_pattern",
     "scene_mesh",
     "atlas_bounds",
     "illuminate",
@@ -75,149 +75,6 @@ __all__ = [
 ]
 
 _EPS_REL = 1e-4  # shadow-ray origin offset, relative to the bounding-box diagonal
-
-
-class RelightError(TorchSSSValueError):
-    """A relighting input that cannot be used; the message says which and why."""
-
-
-def _vec3(fn: str, name: str, v) -> np.ndarray:
-    a = np.asarray(v, dtype=np.float64).reshape(-1)
-    if a.shape != (3,) or not np.isfinite(a).all():
-        raise RelightError(f"{fn}(): {name} must be 3 finite numbers (mm); got {v!r}")
-    return a
-
-
-def _unit(fn: str, name: str, v) -> np.ndarray:
-    a = _vec3(fn, name, v)
-    n = np.linalg.norm(a)
-    if not n > 0:
-        raise RelightError(f"{fn}(): {name} must be a non-zero vector; got {v!r}")
-    return a / n
-
-
-def _per_channel(fn: str, name: str, v, channels: int) -> np.ndarray:
-    a = np.asarray(v, dtype=np.float64).reshape(-1)
-    if a.size == 1:
-        a = np.repeat(a, channels)
-    if a.shape != (channels,) or not np.isfinite(a).all() or (a < 0).any():
-        raise RelightError(f"{fn}(): {name} must be one number >= 0 or {channels} of them (one "
-                           f"per channel); got {v!r}")
-    return a
-
-
-# ---------------------------------------------------------------------------------------------
-# lights
-
-
-@dataclass(frozen=True)
-class PointLight:
-    """An isotropic point light.
-
-    Attributes:
-        position_mm: ``(3,)`` position [mm].
-        intensity_w_sr: radiant intensity [W sr^-1], one number or one per channel.
-    """
-
-    position_mm: tuple
-    intensity_w_sr: object = 1.0
-    kind: str = field(default="point", init=False)
-
-
-@dataclass(frozen=True)
-class SpotLight:
-    """A point light limited to a cone, with a smooth edge.
-
-    Attributes:
-        position_mm: ``(3,)`` position [mm].
-        direction: ``(3,)`` axis of the cone (where it points).
-        intensity_w_sr: on-axis radiant intensity [W sr^-1] (number or per channel).
-        cone_deg: half-angle where the intensity reaches zero [degrees].
-        falloff_deg: width of the smooth (smoothstep) edge inside ``cone_deg`` [degrees].
-    """
-
-    position_mm: tuple
-    direction: tuple
-    intensity_w_sr: object = 1.0
-    cone_deg: float = 20.0
-    falloff_deg: float = 5.0
-    kind: str = field(default="spot", init=False)
-
-
-@dataclass(frozen=True)
-class LaserSpot:
-    """A collimated Gaussian beam (a laser pointer).
-
-    Attributes:
-        origin_mm: ``(3,)`` a point on the beam axis before the object [mm].
-        direction: ``(3,)`` beam direction.
-        power_w: beam power [W] (number or per channel).
-        radius_mm: ``1/e^2`` beam radius ``w`` [mm].
-    """
-
-    origin_mm: tuple
-    direction: tuple
-    power_w: object = 1e-3
-    radius_mm: float = 0.5
-    kind: str = field(default="laser", init=False)
-
-
-@dataclass(frozen=True)
-class ProjectedPattern:
-    """A pinhole projector: a point light whose intensity is an image.
-
-    Attributes:
-        position_mm: ``(3,)`` projector centre [mm].
-        look_at_mm: ``(3,)`` the point the optical axis passes through [mm].
-        pattern: ``(h, w)`` or ``(C, h, w)`` array of values in [0, 1] (row 0 at the top).
-        intensity_w_sr: radiant intensity of a pattern value of 1 [W sr^-1].
-        fov_deg: full horizontal field of view [degrees].
-        up: ``(3,)`` the image's up direction.
-    """
-
-    position_mm: tuple
-    look_at_mm: tuple
-    pattern: np.ndarray
-    intensity_w_sr: object = 1.0
-    fov_deg: float = 30.0
-    up: tuple = (0.0, 0.0, 1.0)
-    kind: str = field(default="pattern", init=False)
-
-
-def make_pattern(spec: str, size: int = 256) -> np.ndarray:
-    """A projector pattern by name: ``checker:N`` (N x N squares), ``stripes:N`` (N vertical
-    bars), ``dots:N`` (an N x N grid of discs), or a path to an image file (grey, in [0, 1]).
-
-    Returns:
-        ``(size, size)`` float32 (files: their own size, ``(3, h, w)`` for colour images).
-    """
-    fn = "make_pattern"
-    name, _, arg = str(spec).partition(":")
-    if name in ("checker", "stripes", "dots"):
-        try:
-            n = int(arg) if arg else 8
-        except ValueError:
-            raise RelightError(f"{fn}(): spec must be NAME:N with an integer N; got "
-                               f"{spec!r}") from None
-        if n < 1:
-            raise RelightError(f"{fn}(): N must be >= 1; got {spec!r}")
-        t = (np.arange(size) + 0.5) / size * n
-        ii, jj = np.meshgrid(t, t, indexing="ij")
-        if name == "checker":
-            p = ((np.floor(ii) + np.floor(jj)) % 2 == 0)
-        elif name == "stripes":
-            p = np.floor(jj) % 2 == 0
-        else:
-            p = ((ii % 1 - 0.5) ** 2 + (jj % 1 - 0.5) ** 2) < 0.3**2
-        return p.astype(np.float32)
-    path = Path(spec)
-    if not path.is_file():
-        raise RelightError(f"{fn}(): spec must be checker:N, stripes:N, dots:N or an image file; "
-                           f"got {spec!r}")
-    from PIL import Image
-
-    img = np.asarray(Image.open(path).convert("RGB"), dtype=np.float32) / 255.0
-    return np.ascontiguousarray(img.transpose(2, 0, 1))
 
 
 def _plain(v):
@@ -268,19 +125,6 @@ def atlas_bounds(atlas) -> tuple[np.ndarray, float]:
     return 0.5 * (lo + hi), float(np.linalg.norm(hi - lo))
 
 
-@dataclass(frozen=True)
-class Illumination:
-    """Per-texel illumination of an atlas.
-
-    Attributes:
-        irradiance: ``(C, H, W)`` float32 irradiance on the surface ``E_s`` [W mm^-2] (cosine and
-            shadowing included; 0 outside the mask).
-        cos_i: ``(H, W)`` float32 cosine of the incidence angle (0 where unlit or back-facing).
-    """
-
-    irradiance: np.ndarray
-    cos_i: np.ndarray
-
 
 def illuminate(atlas, light, channels: int, *, scene=None, shadows: bool = True) -> Illumination:
     """Irradiance on every valid texel of ``atlas`` from one light.
@@ -306,9 +150,9 @@ def illuminate(atlas, light, channels: int, *, scene=None, shadows: bool = True)
     eps = _EPS_REL * atlas_bounds(atlas)[1]
     C = int(channels)
     if isinstance(light, LaserSpot):
-        o = _vec3(fn, "origin_mm", light.origin_mm)
-        d = _unit(fn, "direction", light.direction)
-        P = _per_channel(fn, "power_w", light.power_w, C)
+        o = vec3(fn, "origin_mm", light.origin_mm)
+        d = unit_vector(fn, "direction", light.direction)
+        P = per_channel(fn, "power_w", light.power_w, C)
         w = float(light.radius_mm)
         if not w > 0:
             raise RelightError(f"{fn}(): radius_mm must be > 0; got {light.radius_mm!r}")
@@ -325,15 +169,15 @@ def illuminate(atlas, light, channels: int, *, scene=None, shadows: bool = True)
         lit = near
         d_light = np.full(len(x), np.inf)
     else:
-        pos = _vec3(fn, "position_mm", light.position_mm)
-        I0 = _per_channel(fn, "intensity_w_sr", light.intensity_w_sr, C)
+        pos = vec3(fn, "position_mm", light.position_mm)
+        I0 = per_channel(fn, "intensity_w_sr", light.intensity_w_sr, C)
         to_l = pos - x
         d_light = np.linalg.norm(to_l, axis=1)
         l_dir = to_l / np.maximum(d_light, 1e-300)[:, None]
         cos = np.einsum("nd,nd->n", n, l_dir)
         gain = np.ones((C, len(x)))
         if isinstance(light, SpotLight):
-            axis = _unit(fn, "direction", light.direction)
+            axis = unit_vector(fn, "direction", light.direction)
             cone, soft = math.radians(light.cone_deg), math.radians(light.falloff_deg)
             if not (0 < cone < math.pi and 0 <= soft <= cone):
                 raise RelightError(f"{fn}(): cone_deg must be in (0, 180) and falloff_deg in "
@@ -371,8 +215,8 @@ def _pattern_gain(fn: str, light: ProjectedPattern, x: np.ndarray, C: int):
     if pat.ndim != 3 or pat.shape[0] not in (1, C) or not np.isfinite(pat).all():
         raise RelightError(f"{fn}(): pattern must be (h, w) or ({C}, h, w) finite values; got "
                            f"shape {pat.shape}")
-    pos = _vec3(fn, "position_mm", light.position_mm)
-    f, r, u = _frame(fn, pos, _vec3(fn, "look_at_mm", light.look_at_mm), light.up)
+    pos = vec3(fn, "position_mm", light.position_mm)
+    f, r, u = look_at_frame(fn, pos, vec3(fn, "look_at_mm", light.look_at_mm), light.up)
     h, w = pat.shape[1:]
     rel = x - pos
     z = rel @ f
@@ -425,58 +269,7 @@ def exit_radiance_factor(cos_o, eta: float) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------
-# camera
-
-
-def _frame(fn, eye, target, up):
-    f = target - eye
-    if not np.linalg.norm(f) > 0:
-        raise RelightError(f"{fn}(): the target must differ from the position; got {eye}")
-    f = f / np.linalg.norm(f)
-    up = _unit(fn, "up", up)
-    r = np.cross(f, up)
-    if np.linalg.norm(r) < 1e-9:  # looking along up: pick another up
-        r = np.cross(f, np.array([0.0, 1.0, 0.0]) if abs(f[1]) < 0.9 else np.array([1.0, 0, 0]))
-    r = r / np.linalg.norm(r)
-    return f, r, np.cross(r, f)
-
-
-@dataclass(frozen=True)
-class Camera:
-    """A pinhole camera.
-
-    Attributes:
-        position_mm: ``(3,)`` eye [mm].
-        look_at_mm: ``(3,)`` the point at the image centre [mm].
-        fov_deg: full horizontal field of view [degrees].
-        width_px, height_px: image size [pixels].
-        up: ``(3,)`` up direction.
-    """
-
-    position_mm: tuple
-    look_at_mm: tuple
-    fov_deg: float = 30.0
-    width_px: int = 256
-    height_px: int = 256
-    up: tuple = (0.0, 0.0, 1.0)
-
-    def rays(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(origins (N, 3), unit directions (N, 3))``, row-major pixels, row 0 at the top."""
-        fn = "Camera.rays"
-        if not (int(self.width_px) >= 1 and int(self.height_px) >= 1
-                and 0 < float(self.fov_deg) < 180):
-            raise RelightError(f"{fn}(): width_px, height_px must be >= 1 and fov_deg in (0, "
-                               f"180); got {self.width_px}, {self.height_px}, {self.fov_deg}")
-        eye = _vec3(fn, "position_mm", self.position_mm)
-        f, r, u = _frame(fn, eye, _vec3(fn, "look_at_mm", self.look_at_mm), self.up)
-        w, h = int(self.width_px), int(self.height_px)
-        t = math.tan(math.radians(self.fov_deg) / 2)
-        sx = ((np.arange(w) + 0.5) / w * 2 - 1) * t
-        sy = (1 - (np.arange(h) + 0.5) / h * 2) * t * h / w
-        yy, xx = np.meshgrid(sy, sx, indexing="ij")
-        d = f[None] + xx.reshape(-1, 1) * r[None] + yy.reshape(-1, 1) * u[None]
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        return np.broadcast_to(eye, d.shape).copy(), d
+# camera view
 
 
 def default_light_position(atlas, azimuth_deg: float = -60.0, elevation_deg: float = 40.0,
@@ -499,26 +292,6 @@ def default_camera(atlas, width_px: int = 256, height_px: int = 256, *,
     eye = default_light_position(atlas, azimuth_deg, elevation_deg, dist / diag)
     return Camera(tuple(float(v) for v in eye), tuple(float(v) for v in c), fov, int(width_px),
                   int(height_px))
-
-
-@dataclass(frozen=True)
-class CameraView:
-    """Where each pixel of a camera lands in the texel grid (computed once, reused per frame).
-
-    Attributes:
-        hit: ``(h, w)`` bool, the pixel sees the object.
-        texel: ``(N_hit, 4)`` int64 flat texel indices of the bilinear footprint.
-        weight: ``(N_hit, 4)`` float32 bilinear weights over valid texels (rows sum to 1; 0 for
-            a pixel whose footprint has no valid texel).
-        cos_o: ``(N_hit,)`` cosine between the surface normal and the direction to the eye.
-        camera: the :class:`Camera`.
-    """
-
-    hit: np.ndarray
-    texel: np.ndarray
-    weight: np.ndarray
-    cos_o: np.ndarray
-    camera: Camera
 
 
 def view(atlas, camera: Camera, *, scene=None) -> CameraView:
@@ -622,43 +395,6 @@ def write_gif(path, frames_u8: np.ndarray, fps: float = 10.0) -> None:
     with atomic_write(path, "wb") as fh:
         ims[0].save(fh, format="GIF", save_all=True, append_images=ims[1:],
                     duration=int(round(1000 / fps)), loop=0)
-
-
-# ---------------------------------------------------------------------------------------------
-# the model, in onnxruntime
-
-
-class OnnxTransfer:
-    """An exported transfer model run in onnxruntime (CPU).
-
-    Args:
-        path: ``NAME.onnx`` (its sidecar ``NAME.json`` is read and validated).
-        threads: intra-op threads (default: onnxruntime's choice).
-
-    Attributes:
-        meta: the sidecar dict; ``texture_size``, ``channels``, ``eta`` from it.
-    """
-
-    def __init__(self, path, threads: int | None = None):
-        from torchsss.deploy import ort_session, read_sidecar
-
-        self.meta, self.path = read_sidecar(path)
-        af = self.meta.get("atlas_file")
-        self.atlas_path = self.path.parent / af if af else None
-        self.session = ort_session(self.path, threads)
-        self.texture_size = tuple(self.meta["texture_size"])
-        self.channels = int(self.meta["channels"])
-        self.eta = self.meta.get("eta")
-
-    def __call__(self, flux) -> np.ndarray:
-        """``(C, H, W)`` or ``(B, C, H, W)`` flux entering [W] -> exitance [W mm^-2], same
-        shape; a wrong shape raises ``TorchSSSValueError`` naming the model's shape."""
-        from torchsss.deploy import run_onnx
-
-        x = np.asarray(flux, np.float32)
-        if x.ndim == 3:
-            return run_onnx(self.session, x[None])[0]
-        return run_onnx(self.session, x)
 
 
 # ---------------------------------------------------------------------------------------------

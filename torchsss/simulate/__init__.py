@@ -5,7 +5,6 @@ the impulse dataset writer.
   (:func:`make_field`, :func:`preset_names`).
 - :mod:`~torchsss.simulate.diffusion`: :class:`VoxelGrid`, :class:`DiffusionSolver`
   (finite-volume diffusion with the Robin boundary, factorized once per wavelength).
-- :mod:`~torchsss.simulate.reference`: the exact Robin half-space solution (Hankel transform).
 - :mod:`~torchsss.simulate.surface`: :class:`SurfaceSimulator`, flux entering per texel ->
   exitance per texel on an atlas (``response(E)``, ``impulse_responses(...)``).
 - :mod:`~torchsss.simulate.camera`: :class:`HDRCamera`, :func:`visible_texels`,
@@ -29,13 +28,12 @@ from torchsss.simulate.fields import (
     make_field,
     preset_names,
 )
-from torchsss.simulate.reference import robin_halfspace_exitance, robin_halfspace_total
 from torchsss.simulate.surface import SurfaceSimulator
 
 __all__ = [
     "DEFAULT_WAVELENGTHS_NM", "DiffusionSolver", "HDRCamera", "HomogeneousField",
     "InclusionsField", "LayeredField", "MarbleField", "MaterialField", "Medium", "Spectrum",
     "SurfaceSimulator", "VoxelGrid", "blue_noise_texels", "ground_truth", "load_object",
-    "make_field", "nested_dissection", "preset_names", "robin_halfspace_exitance",
-    "robin_halfspace_total", "simulate_dataset", "turntable_views", "visible_texels",
+    "make_field", "nested_dissection", "preset_names",
+    "simulate_dataset", "turntable_views", "visible_texels",
 ]

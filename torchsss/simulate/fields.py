@@ -23,6 +23,7 @@ References:
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -170,8 +171,8 @@ def _blend(media: Sequence[Medium], weights: np.ndarray, wavelengths_nm) -> tupl
 
 
 @dataclass(frozen=True)
-class MaterialField:
-    """Base class: call with ``points (N, 3)`` [mm] -> ``(sigma_a, sigma_s_prime)``, each
+class MaterialField(abc.ABC):
+    """Abstract base class: call with ``points (N, 3)`` [mm] -> ``(sigma_a, sigma_s_prime)``, each
     ``(C, N)`` float64 [mm^-1] at ``wavelengths_nm``."""
 
     name: str
@@ -195,8 +196,10 @@ class MaterialField:
     def __call__(self, points) -> tuple[np.ndarray, np.ndarray]:
         return self._evaluate(_points(f"{type(self).__name__}.__call__", points))
 
+    @abc.abstractmethod
     def _evaluate(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        raise NotImplementedError
+        """``(sigma_a, sigma_s_prime)``, each ``(C, N)`` float64 [mm^-1], at checked points
+        ``p (N, 3)`` float64 [mm]."""
 
     def describe(self) -> dict:
         """JSON-ready description (written into dataset manifests)."""

@@ -1,0 +1,266 @@
+"""The fit's configuration: ``FitConfig`` and its tables, read from ``FIT.toml``.
+
+``load_config(path, overrides)`` reads any subset of ``FitConfig``'s keys (unknown keys and wrong
+types are an error naming the key), merges ``overrides`` over the file (``merge_config``) and
+validates every range; ``FitConfigError`` carries the message.
+
+Imports no torch and no other ``torchsss.fit`` module (it is the bottom of the fit room).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+from torchsss._checks import TorchSSSValueError
+
+__all__ = [
+    "FitConfig",
+    "ModelConfig",
+    "OptimConfig",
+    "LossConfig",
+    "RegularizationConfig",
+    "FitConfigError",
+    "load_config",
+    "merge_config",
+]
+
+
+class FitConfigError(TorchSSSValueError):
+    """A bad fit configuration (unknown key, wrong type, out of range); the message says which."""
+
+
+@dataclass
+class ModelConfig:
+    """How the model is built (``[model]``).
+
+    ``material`` names the ``physics.materials`` preset of the initial (and homogeneous) maps;
+    ``sigma_a``/``sigma_s_prime``/``eta`` override it (empty / 0 = the preset's).
+    ``split_radius_mm = 0`` is ``(kernel_size // 2)`` texel pitches; ``far_radius_mm = 0`` keeps
+    every vertex pair beyond the split. ``residuals = false`` gives the physical model (maps and
+    eta only); the per-part switches refine that. ``profile`` is the prior's radial profile:
+    ``robin`` (the exact half-space diffusion solution; default), ``dipole``, ``better-dipole``.
+    """
+
+    material: str = "marble"
+    sigma_a: list = field(default_factory=list)
+    sigma_s_prime: list = field(default_factory=list)
+    eta: float = 0.0
+    kernel_size: int = 7
+    split_radius_mm: float = 0.0
+    far_radius_mm: float = 0.0
+    max_pairs: int = 20_000_000
+    homogeneous: bool = False
+    residuals: bool = True
+    pair_residual: bool = False
+    vertex_residual: bool = True
+    texel_residual: bool = True
+    texel_factor: bool = False
+    modulation: bool = True
+    radial_knots: int = 24
+    footprint_samples: int = 4
+    profile: str = "robin"
+    learn_eta: bool = True
+
+
+@dataclass
+class OptimConfig:
+    """Adam with linear warm-up and cosine decay to ``lr * lr_final_fraction`` (``[optim]``)."""
+
+    steps: int = 400
+    batch_size: int = 16
+    lr: float = 0.03
+    lr_maps_scale: float = 1.0
+    lr_final_fraction: float = 0.05
+    warmup_steps: int = 50
+
+
+@dataclass
+class LossConfig:
+    """``model_error_floor``: the relative tolerance ``delta`` of the asinh loss (``[loss]``)."""
+
+    model_error_floor: float = 0.02
+
+
+@dataclass
+class RegularizationConfig:
+    """Weights of the regularizers (``[regularization]``), each a mean over its terms.
+
+    Smoothness terms are squared differences of log values between 4-neighbour texels (through
+    the seam table, so they cross seams); ``residual_size`` is the mean square of every learned
+    log residual; ``radial_smoothness`` penalises second differences of the radial correction;
+    ``maps_prior`` pulls the log maps toward the initial material. ``maps_smoothness_norm``:
+    ``l2`` (squared differences, per channel and map) or ``group-tv`` (edge-preserving: the
+    Charbonnier-smoothed norm of the differences of both log maps in all channels together, so
+    veins, where every coefficient changes, stay sharp and share one edge; ``maps_tv_eps`` is
+    its smoothing scale in log units). The texel factors share ``rho_smoothness``.
+    """
+
+    maps_smoothness: float = 30.0
+    maps_smoothness_norm: str = "l2"
+    maps_tv_eps: float = 0.02
+    rho_smoothness: float = 10.0
+    kernel_smoothness: float = 10.0
+    residual_size: float = 0.1
+    radial_smoothness: float = 1.0
+    maps_prior: float = 0.0
+
+
+@dataclass
+class FitConfig:
+    """Everything a fit depends on; ``FIT.toml`` holds any subset (unknown keys are an error)."""
+
+    seed: int = 0
+    device: str = "auto"
+    threads: int = 0
+    holdout_fraction: float = 0.2
+    eval_every: int = 100
+    checkpoint_every: int = 200
+    model: ModelConfig = field(default_factory=ModelConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    regularization: RegularizationConfig = field(default_factory=RegularizationConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "config") -> FitConfig:
+        cfg = _from_dict(cls, d, source, "")
+        _validate(cfg, source)
+        return cfg
+
+
+def _from_dict(cls, d, source: str, prefix: str):
+    if not isinstance(d, dict):
+        raise FitConfigError(f"load_config(): {source}: {prefix[:-1] or 'the top level'} must "
+                             f"be a table; got {type(d).__name__}")
+    fields_ = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(fields_))
+    if unknown:
+        raise FitConfigError(
+            f"load_config(): {source}: unknown key {prefix + unknown[0]!r} (known keys"
+            f"{' in [' + prefix[:-1] + ']' if prefix else ''}: {', '.join(sorted(fields_))})"
+        )
+    kw = {}
+    for name, value in d.items():
+        default = getattr(cls(), name)
+        key = prefix + name
+        if dataclasses.is_dataclass(default):
+            kw[name] = _from_dict(type(default), value, source, key + ".")
+            continue
+        want = type(default)
+        ok = (
+            isinstance(value, bool) if want is bool
+            else isinstance(value, int) and not isinstance(value, bool) if want is int
+            else isinstance(value, (int, float)) and not isinstance(value, bool)
+            if want is float
+            else isinstance(value, list) if want is list
+            else isinstance(value, want)
+        )
+        if not ok:
+            raise FitConfigError(
+                f"load_config(): {source}: {key} must be a {want.__name__}; got {value!r}"
+            )
+        kw[name] = float(value) if want is float else value
+    return cls(**kw)
+
+
+def _validate(cfg: FitConfig, source: str) -> None:
+    def bad(key, rule, value):
+        raise FitConfigError(f"load_config(): {source}: {key} must {rule}; got {value!r}")
+
+    if cfg.device not in ("auto", "cpu", "cuda") and not cfg.device.startswith("cuda:"):
+        bad("device", "be auto, cpu, cuda or cuda:N", cfg.device)
+    if cfg.threads < 0:
+        bad("threads", "be >= 0 (0 = torch's default)", cfg.threads)
+    if not 0.0 < cfg.holdout_fraction < 1.0:
+        bad("holdout_fraction", "lie in (0, 1)", cfg.holdout_fraction)
+    for k in ("eval_every", "checkpoint_every"):
+        if getattr(cfg, k) < 0:
+            bad(k, "be >= 0 (0 = never)", getattr(cfg, k))
+    m, o = cfg.model, cfg.optim
+    if m.kernel_size < 1 or m.kernel_size % 2 == 0:
+        bad("model.kernel_size", "be an odd int >= 1", m.kernel_size)
+    for k in ("split_radius_mm", "far_radius_mm", "eta"):
+        if getattr(m, k) < 0:
+            bad(f"model.{k}", "be >= 0 (0 = automatic)", getattr(m, k))
+    if 0 < m.eta <= 1:
+        bad("model.eta", "be > 1 (or 0 for the material's)", m.eta)
+    if len(m.sigma_a) != len(m.sigma_s_prime):
+        bad("model.sigma_s_prime", f"have as many entries as sigma_a ({len(m.sigma_a)})",
+            m.sigma_s_prime)
+    for k in ("sigma_a", "sigma_s_prime"):
+        vals = getattr(m, k)
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0
+                   for v in vals):
+            bad(f"model.{k}", "be a list of numbers > 0", vals)
+    if m.radial_knots == 1 or m.radial_knots < 0:
+        bad("model.radial_knots", "be 0 or >= 2", m.radial_knots)
+    from torchsss.physics.profiles import PROFILES
+
+    if cfg.regularization.maps_smoothness_norm not in ("l2", "group-tv"):
+        bad("regularization.maps_smoothness_norm", "be one of ['l2', 'group-tv']",
+            cfg.regularization.maps_smoothness_norm)
+    if m.profile not in PROFILES:
+        bad("model.profile", f"be one of {list(PROFILES)}", m.profile)
+    if m.footprint_samples < 1:
+        bad("model.footprint_samples", "be >= 1", m.footprint_samples)
+    if m.max_pairs < 0:
+        bad("model.max_pairs", "be >= 0", m.max_pairs)
+    if o.steps < 0:
+        bad("optim.steps", "be >= 0", o.steps)
+    if o.batch_size < 1:
+        bad("optim.batch_size", "be >= 1", o.batch_size)
+    for k in ("lr", "lr_maps_scale"):
+        if not getattr(o, k) > 0:
+            bad(f"optim.{k}", "be > 0", getattr(o, k))
+    if not 0 < o.lr_final_fraction <= 1:
+        bad("optim.lr_final_fraction", "lie in (0, 1]", o.lr_final_fraction)
+    if o.warmup_steps < 0:
+        bad("optim.warmup_steps", "be >= 0", o.warmup_steps)
+    if not cfg.loss.model_error_floor > 0:
+        bad("loss.model_error_floor", "be > 0", cfg.loss.model_error_floor)
+    for f in dataclasses.fields(RegularizationConfig):
+        v = getattr(cfg.regularization, f.name)
+        if isinstance(v, str):
+            continue
+        if not (v >= 0 and math.isfinite(v)):
+            bad(f"regularization.{f.name}", "be a finite number >= 0", v)
+
+
+def load_config(path=None, overrides: dict | None = None) -> FitConfig:
+    """Read ``FIT.toml`` (any subset of ``FitConfig``'s keys; unknown keys are an error).
+
+    ``overrides`` (a nested dict, same layout) is merged over the file.
+    """
+    d: dict = {}
+    source = "config"
+    if path is not None:
+        source = str(path)
+        p = Path(path)
+        if not p.is_file():
+            raise FitConfigError(f"load_config(): {source} must be an existing TOML file")
+        try:
+            d = tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise FitConfigError(f"load_config(): {source} is not valid TOML: {exc}") from None
+    if overrides:
+        d = merge_config(d, overrides)
+    return FitConfig.from_dict(d, source)
+
+
+def merge_config(a: dict, b: dict) -> dict:
+    """``a`` updated by ``b``, recursively for nested tables (config overrides)."""
+    out = dict(a)
+    for k, v in b.items():
+        nested = isinstance(v, dict) and isinstance(out.get(k), dict)
+        out[k] = merge_config(out[k], v) if nested else v
+    return out

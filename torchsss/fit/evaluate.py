@@ -1,0 +1,61 @@
+"""Evaluation of a fitted model on impulses: predictions and relative L2 errors.
+
+``predict(model, data, idx)`` gives the predicted responses per unit flux of impulses of an
+``ImpulseData`` (``torchsss.fit.loop``); ``evaluate(model, data, idx)`` their per-impulse
+relative L2 errors (``relative_l2``) against the observation over observed texels and, for
+simulated data, against the noiseless truth over all valid texels. The fit loop (held-out
+error during training) and the report both use it.
+
+Imports torch and ``torchsss.model`` only: never another ``torchsss.fit`` module (``data`` is
+duck-typed as an ``ImpulseData``), so the loop and the report can both import it.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from torchsss.model import HierarchicalTransfer
+
+__all__ = ["predict", "evaluate", "relative_l2"]
+
+
+def relative_l2(pred, ref, mask=None) -> torch.Tensor:
+    """Per-row ``||pred - ref|| / ||ref||`` over ``mask`` (all texels when ``None``), ``(n,)``."""
+    if mask is None:
+        mask = torch.ones_like(ref, dtype=torch.bool)
+    m = mask.to(ref.dtype)
+    num = (((pred - ref) * m) ** 2).sum(1).sqrt()
+    den = ((ref * m) ** 2).sum(1).sqrt().clamp(min=torch.finfo(ref.dtype).tiny)
+    return num / den
+
+
+@torch.no_grad()
+def predict(model: HierarchicalTransfer, data, idx=None, chunk: int = 32):
+    """Predicted responses per unit flux ``(len(idx), N)`` (CPU float32)."""
+    idx = list(range(len(data))) if idx is None else list(idx)
+    dev = model.valid_index.device
+    out = []
+    for a in range(0, len(idx), chunk):
+        sel = torch.as_tensor(idx[a:a + chunk], dtype=torch.long)
+        out.append(model.impulse_response(data.texel[sel].to(dev), data.channel[sel].to(dev))
+                   .float().cpu())
+    if not out:
+        return torch.zeros(0, model.n_texels)
+    return torch.cat(out)
+
+
+@torch.no_grad()
+def evaluate(model: HierarchicalTransfer, data, idx=None) -> dict:
+    """Per-impulse relative L2 errors of ``idx`` (default all): against the observation over
+    observed texels, and against the noiseless truth over all valid texels when present."""
+    idx = list(range(len(data))) if idx is None else list(idx)
+    if not idx:
+        return {"ids": [], "rel_l2_observed": [], "rel_l2_truth": None}
+    pred = predict(model, data, idx)
+    sel = torch.as_tensor(idx, dtype=torch.long)
+    obs = relative_l2(pred, data.response[sel], data.mask[sel])
+    out = {"ids": [data.ids[i] for i in idx], "channel": data.channel[sel].tolist(),
+           "rel_l2_observed": obs.tolist(), "rel_l2_truth": None}
+    if data.truth is not None:
+        out["rel_l2_truth"] = relative_l2(pred, data.truth[sel]).tolist()
+    return out

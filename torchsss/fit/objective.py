@@ -1,0 +1,116 @@
+"""The fit's objective: the data term (``impulse_loss``) and the regularizers.
+
+The loss (``impulse_loss``) compares the prediction ``p`` and the observation ``y`` at observed
+texels through ``z = asinh(p / sigma) - asinh(y / sigma)``, with ``sigma`` the texel's noise std.
+``asinh(x / sigma)`` is linear for ``|x| << sigma`` and ``log(2 x / sigma)`` for ``x >> sigma``,
+so ``z`` is the noise-normalised residual ``(p - y) / sigma`` at the noise floor and the log
+ratio ``log(p / y)`` above it: a texel at 1e-6 of the peak counts as much as the peak when both
+are measured to the same relative precision, and a texel lost in noise cannot dominate. The
+noise of ``asinh(y / sigma)`` has variance ``sigma^2 / (y^2 + sigma^2)`` (delta method); adding a
+model-error floor ``delta^2`` gives the per-texel weight ``1 / (sigma^2 / (y^2 + sigma^2) +
+delta^2)``: plain chi-square where noise dominates, relative error with tolerance ``delta``
+where the signal does, so neither end of a 1:1e6 dynamic range takes over the fit.
+
+``regularization(model, cfg, edges, init_log)`` is the weighted sum of the terms of
+``RegularizationConfig``; ``neighbour_edges(model)`` gives the 4-neighbour texel pairs (through
+the seam table) that its smoothness terms run over.
+
+Imports torch, ``torchsss.model`` and, of the fit room, ``torchsss.fit.config`` only: never the
+loop, the checkpoints, the evaluation or the report.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from torchsss.fit.config import RegularizationConfig
+from torchsss.model import HierarchicalTransfer
+
+__all__ = ["impulse_loss", "neighbour_edges", "regularization"]
+
+
+def impulse_loss(pred, obs, sigma, mask, model_error_floor: float = 0.02) -> torch.Tensor:
+    """Mean over impulses of the mean over observed texels of the weighted asinh residual.
+
+    ``z = asinh(pred / sigma) - asinh(obs / sigma)``, weight ``1 / (sigma^2 / (obs^2 + sigma^2)
+    + delta^2)`` (see the module docstring: chi-square at the noise floor, relative error with
+    tolerance ``delta = model_error_floor`` above it). All ``(n, N)``; returns a scalar.
+    """
+    s = torch.where(mask, sigma, torch.ones_like(sigma))
+    z = torch.asinh(pred / s) - torch.asinh(obs / s)
+    var = s * s / (obs * obs + s * s)
+    w = mask.to(pred.dtype) / (var + model_error_floor**2)
+    per = (w * z * z).sum(1) / mask.sum(1).clamp(min=1).to(pred.dtype)
+    return per.mean()
+
+
+def neighbour_edges(model: HierarchicalTransfer) -> torch.Tensor:
+    """``(2, M)`` 4-neighbour texel pairs through the seam table (each once)."""
+    loc = model.local
+    k, r = loc.kernel_size, loc.kernel_size // 2
+    if k == 1:
+        return torch.zeros(2, 0, dtype=torch.long, device=loc.table.device)
+    cols = [r * k + r + 1, (r + 1) * k + r]  # (dy, dx) = (0, 1), (1, 0)
+    t = torch.arange(loc.n_texels, device=loc.table.device)
+    out = []
+    for j in cols:
+        s = loc.table[:, j]
+        ok = (s >= 0) & (s != t)
+        out.append(torch.stack([t[ok], s[ok]]))
+    e = torch.cat(out, 1)
+    e = torch.sort(e, 0).values
+    return torch.unique(e, dim=1)
+
+
+def _smooth(x: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
+    # x (..., N): mean squared difference across the edges
+    if edges.shape[1] == 0:
+        return x.sum() * 0
+    return ((x[..., edges[0]] - x[..., edges[1]]) ** 2).mean()
+
+
+def _group_tv(maps: list[torch.Tensor], edges: torch.Tensor, eps: float) -> torch.Tensor:
+    # Edge-preserving smoothness shared across channels and maps: the mean over edges of
+    # sqrt(sum_{c, map} (x_s - x_t)^2 + eps^2) - eps (Charbonnier-smoothed group total variation;
+    # a vein is one edge in all channels and both coefficients, paid for once).
+    if edges.shape[1] == 0:
+        return maps[0].sum() * 0
+    sq = sum(((m[..., edges[0]] - m[..., edges[1]]) ** 2).reshape(-1, edges.shape[1]).sum(0)
+             for m in maps)
+    return (torch.sqrt(sq + eps * eps) - eps).mean()
+
+
+def regularization(model: HierarchicalTransfer, cfg: RegularizationConfig, edges, init_log=None):
+    """The weighted sum of the regularizers and its parts (a dict of floats)."""
+    p = model.prior
+    terms = {}
+    zero = p.log_sigma_a.sum() * 0
+    if not p.homogeneous and cfg.maps_smoothness:
+        if cfg.maps_smoothness_norm == "group-tv":
+            terms["maps_smoothness"] = cfg.maps_smoothness * _group_tv(
+                [p.log_sigma_a, p.log_sigma_s_prime], edges, cfg.maps_tv_eps)
+        else:
+            terms["maps_smoothness"] = cfg.maps_smoothness * (
+                _smooth(p.log_sigma_a, edges) + _smooth(p.log_sigma_s_prime, edges))
+    if model.modulation.learnable and cfg.rho_smoothness:
+        terms["rho_smoothness"] = cfg.rho_smoothness * _smooth(model.modulation.log_rho, edges)
+    tf = model.local.texel_factor
+    if tf is not None and cfg.rho_smoothness:
+        terms["factor_smoothness"] = cfg.rho_smoothness * _smooth(tf, edges)
+    tr = model.local.texel_residual
+    if tr is not None and cfg.kernel_smoothness:
+        terms["kernel_smoothness"] = cfg.kernel_smoothness * _smooth(tr.transpose(1, 2), edges)
+    if cfg.residual_size:
+        res = [q for q in model.residual_parameters() if q is not p.radial]
+        if res:
+            terms["residual_size"] = cfg.residual_size * sum((q * q).mean() for q in res)
+    if p.radial is not None and cfg.radial_smoothness and p.radial.shape[1] > 2:
+        g = p.radial
+        terms["radial_smoothness"] = cfg.radial_smoothness * (
+            (g[:, 2:] - 2 * g[:, 1:-1] + g[:, :-2]) ** 2).mean()
+    if cfg.maps_prior and init_log is not None:
+        terms["maps_prior"] = cfg.maps_prior * (
+            ((p.log_sigma_a - init_log[0]) ** 2).mean()
+            + ((p.log_sigma_s_prime - init_log[1]) ** 2).mean())
+    total = sum(terms.values(), zero)
+    return total, {k: float(v.detach()) for k, v in terms.items()}

@@ -1,0 +1,219 @@
+"""The physical prior shared by both terms of the transfer model, and the footprint rule.
+
+- ``PhysicalPrior``: per-texel ``sigma_a`` and ``sigma_s'`` maps [mm^-1] (or one value per channel,
+  ``homogeneous=True``), a global ``eta``, all in log space (``eta = 1 + exp(.)``), the radial
+  log-correction ``g_c(d)`` shared by the global and the local term, and the near/far split
+  radius [mm] -- the one place it is stored. A ``HierarchicalTransfer`` registers it once
+  (state-dict keys ``prior.*``); its terms hold a plain reference.
+  The radial profile ``R_d`` is a choice (``profile``, one of
+  :data:`torchsss.physics.profiles.PROFILES`): the exact Robin half-space solution by default
+  (what diffusion-simulated data obey; the classical dipole is 2x high at the source).
+- ``footprint_rd``: the mean of a profile ``R_d`` over a square source texel (Gauss-Legendre
+  product rule), the rule the local term uses on its innermost 3x3 slots.
+
+Imports only ``torchsss._checks`` and ``torchsss.physics``; never fit, deploy or anything above.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from torchsss._checks import TorchSSSValueError, check_positive
+from torchsss.physics.profiles import PROFILES, profile_rd
+
+__all__ = ["PhysicalPrior", "footprint_rd"]
+
+
+def _footprint_nodes(n: int, dtype, device):
+    """Gauss-Legendre product nodes ``(a, b)`` on ``[-1/2, 1/2]^2`` and weights summing to 1."""
+    x, w = np.polynomial.legendre.leggauss(n)
+    a = torch.as_tensor(0.5 * x, dtype=dtype, device=device)
+    wa = torch.as_tensor(0.5 * w, dtype=dtype, device=device)
+    aa, bb = torch.meshgrid(a, a, indexing="ij")
+    return aa.reshape(-1), bb.reshape(-1), (wa[:, None] * wa[None, :]).reshape(-1)
+
+
+def footprint_rd(d, h, cos_phi, sin_phi, sigma_a, sigma_s_prime, eta, samples: int = 4,
+                 profile: str = "robin"):
+    """Mean of a profile ``R_d`` over a square source texel, seen from a point at distance ``d``.
+
+    The source is a square of side ``h`` [mm] whose centre lies at distance ``d`` [mm] from the
+    evaluation point, along the direction ``(cos_phi, sin_phi)`` in the square's own axes. With
+    ``(a, b)`` the ``samples x samples`` Gauss-Legendre nodes of ``[-1/2, 1/2]^2`` (weights
+    ``w_ab``), ``r^2 = d^2 + 2 d h (a cos_phi + b sin_phi) + h^2 (a^2 + b^2)`` and the result is
+    ``sum_ab w_ab R_d(r_ab)`` [mm^-2 per unit flux entering]: the exitance at the point per unit
+    flux spread uniformly over the texel (by reciprocity also the mean exitance over the texel
+    for a point source at distance ``d``, what a camera pixel integrates). ``R_d`` is smooth in
+    ``r^2`` (the source lies ``1/sigma_t'`` deep), so 4 nodes per side hold the texel mean to
+    < 0.5 % at ``d = 0`` for texels up to 2.5 reduced mean free paths wide. All arguments
+    broadcast elementwise.
+    """
+    if samples < 1:
+        raise TorchSSSValueError(f"footprint_rd(): samples must be >= 1; got {samples}")
+    rd = profile_rd(profile)
+    d = d if isinstance(d, torch.Tensor) else torch.as_tensor(d)
+
+    def t(x):
+        return x if isinstance(x, torch.Tensor) else torch.as_tensor(x, dtype=d.dtype,
+                                                                     device=d.device)
+
+    a, b, w = _footprint_nodes(samples, d.dtype, d.device)
+    d_, h_ = d[..., None], t(h)[..., None]
+    c_, s_ = t(cos_phi)[..., None], t(sin_phi)[..., None]
+    # Squared distance from the point to each sample of the footprint.
+    r2 = d_ * d_ + 2.0 * d_ * h_ * (a * c_ + b * s_) + h_ * h_ * (a * a + b * b)
+    r = torch.sqrt(torch.clamp(r2, min=0.0))
+    return (rd(r, t(sigma_a)[..., None], t(sigma_s_prime)[..., None], eta) * w).sum(-1)
+
+
+class PhysicalPrior(nn.Module):
+    """The physical side shared by the local and the global term.
+
+    Holds the per-texel (or homogeneous) ``sigma_a`` and ``sigma_s'`` maps [mm^-1] in log space,
+    the global ``eta`` (as ``log(eta - 1)``), the shared radial log-correction ``g_c(d)`` and the
+    near/far split radius [mm] -- the one place it is stored. A ``HierarchicalTransfer``
+    registers it once (``prior.*``); its two terms read it through a plain reference.
+
+    Args:
+        sigma_a, sigma_s_prime: ``(C,)`` or ``(C, N)`` initial coefficients [mm^-1].
+        eta: relative index of refraction (> 1).
+        n_texels: number of valid texels ``N``.
+        split_radius_mm: pairs closer than this are local, farther ones global.
+        homogeneous: one coefficient per channel instead of per-texel maps.
+        radial_scale_mm, radial_max_mm, radial_knots: knots of ``g_c`` uniform in
+            ``log1p(d / radial_scale_mm)`` over ``[0, radial_max_mm]``; ``radial_knots=0``
+            disables the radial correction.
+    """
+
+    def __init__(
+        self,
+        sigma_a,
+        sigma_s_prime,
+        eta: float,
+        n_texels: int,
+        split_radius_mm: float,
+        *,
+        homogeneous: bool = False,
+        radial_scale_mm: float = 0.25,
+        radial_max_mm: float = 100.0,
+        radial_knots: int = 24,
+        profile: str = "robin",
+    ):
+        super().__init__()
+        fn = "PhysicalPrior"
+        if profile not in PROFILES:
+            raise TorchSSSValueError(f"{fn}(): profile must be one of {list(PROFILES)}; "
+                                     f"got {profile!r}")
+        sa = torch.as_tensor(sigma_a, dtype=torch.get_default_dtype())
+        ssp = torch.as_tensor(sigma_s_prime, dtype=torch.get_default_dtype())
+        check_positive(fn, "sigma_a", sa)
+        check_positive(fn, "sigma_s_prime", ssp)
+        if sa.shape != ssp.shape or sa.dim() not in (1, 2):
+            raise TorchSSSValueError(
+                f"{fn}(): sigma_a and sigma_s_prime must share a (C,) or (C, N) shape; "
+                f"got {tuple(sa.shape)} and {tuple(ssp.shape)}"
+            )
+        if not float(eta) > 1.0:
+            raise TorchSSSValueError(f"{fn}(): eta must be > 1; got {eta}")
+        if not float(split_radius_mm) > 0:
+            raise TorchSSSValueError(f"{fn}(): split_radius_mm must be > 0; got {split_radius_mm}")
+        if radial_knots == 1 or radial_knots < 0:
+            raise TorchSSSValueError(f"{fn}(): radial_knots must be 0 or >= 2; got {radial_knots}")
+        self.channels = int(sa.shape[0])
+        self.n_texels = int(n_texels)
+        self.homogeneous = bool(homogeneous)
+        self.split_radius_mm = float(split_radius_mm)
+        self.radial_scale_mm = float(radial_scale_mm)
+        self.radial_max_mm = float(radial_max_mm)
+        self.radial_knots = int(radial_knots)
+        self.profile = str(profile)
+        width = 1 if homogeneous else self.n_texels
+        if sa.dim() == 1:
+            sa, ssp = sa[:, None].expand(-1, width), ssp[:, None].expand(-1, width)
+        elif sa.shape[1] != width:
+            raise TorchSSSValueError(
+                f"{fn}(): sigma_a must have {width} columns; got {tuple(sa.shape)}"
+            )
+        self.log_sigma_a = nn.Parameter(sa.log().contiguous().clone())
+        self.log_sigma_s_prime = nn.Parameter(ssp.log().contiguous().clone())
+        self.log_eta_minus_1 = nn.Parameter(torch.tensor(math.log(float(eta) - 1.0)))
+        if radial_knots:
+            self.radial = nn.Parameter(torch.zeros(self.channels, radial_knots))
+        else:
+            self.radial = None
+
+    # -- physical values ---------------------------------------------------------------------
+    def texel_log_params(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(log sigma_a, log sigma_s')`` per channel and valid texel, each ``(C, N)``."""
+        shape = (self.channels, self.n_texels)
+        return self.log_sigma_a.expand(shape), self.log_sigma_s_prime.expand(shape)
+
+    def sigma_a(self) -> torch.Tensor:
+        """``(C, N)`` absorption map [mm^-1]."""
+        return self.texel_log_params()[0].exp()
+
+    def sigma_s_prime(self) -> torch.Tensor:
+        """``(C, N)`` reduced scattering map [mm^-1]."""
+        return self.texel_log_params()[1].exp()
+
+    def rd(self, r, sigma_a, sigma_s_prime) -> torch.Tensor:
+        """The prior's profile ``R_d(r)`` [mm^-2] at this prior's ``eta`` (elementwise)."""
+        return profile_rd(self.profile)(r, sigma_a, sigma_s_prime, self.eta())
+
+    def footprint_rd(self, d, h, cos_phi, sin_phi, sigma_a, sigma_s_prime,
+                     samples: int) -> torch.Tensor:
+        """:func:`footprint_rd` with this prior's profile and ``eta``."""
+        return footprint_rd(d, h, cos_phi, sin_phi, sigma_a, sigma_s_prime, self.eta(), samples,
+                            self.profile)
+
+    def eta(self) -> torch.Tensor:
+        """The relative index of refraction (0-d tensor, > 1)."""
+        return 1.0 + self.log_eta_minus_1.exp()
+
+    def _knot_coordinate(self, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        K = self.radial_knots
+        step = math.log1p(self.radial_max_mm / self.radial_scale_mm) / (K - 1)
+        x = torch.log1p(d / self.radial_scale_mm) / step
+        x = torch.clamp(x, 0.0, K - 1.0)
+        i0 = torch.clamp(torch.floor(x), max=K - 2.0)
+        return i0.long(), x - i0
+
+    def radial_log(self, d: torch.Tensor, channel: torch.Tensor | None = None) -> torch.Tensor:
+        """The shared radial log-correction ``g_c(d)``.
+
+        ``d`` any shape [mm]. Without ``channel`` returns ``(C, *d.shape)``; with a long tensor
+        ``channel`` of ``d``'s shape returns ``g_{channel}(d)`` elementwise.
+        """
+        K = self.radial_knots
+        if self.radial is None:
+            if channel is None:
+                return d.new_zeros((self.channels, *d.shape))
+            return d.new_zeros(d.shape)
+        i0, f = self._knot_coordinate(d)
+        if channel is None:
+            flat0, flatf = i0.reshape(-1), f.reshape(-1)
+            g0 = self.radial.index_select(1, flat0)
+            g1 = self.radial.index_select(1, flat0 + 1)
+            return (g0 + (g1 - g0) * flatf).reshape(self.channels, *d.shape)
+        flat = (channel * K + i0).reshape(-1)
+        rf = self.radial.reshape(-1)
+        g0 = rf.index_select(0, flat).reshape(d.shape)
+        g1 = rf.index_select(0, flat + 1).reshape(d.shape)
+        return g0 + (g1 - g0) * f
+
+    def extra_repr(self) -> str:
+        sa = self.sigma_a().detach()
+        ssp = self.sigma_s_prime().detach()
+        kind = "homogeneous" if self.homogeneous else f"{self.n_texels} texels"
+        return (
+            f"channels={self.channels}, {kind}, "
+            f"sigma_a~{[round(v, 5) for v in sa.mean(1).tolist()]} mm^-1, "
+            f"sigma_s_prime~{[round(v, 4) for v in ssp.mean(1).tolist()]} mm^-1, "
+            f"eta={float(self.eta().detach()):.4f}, split_radius={self.split_radius_mm:g} mm, "
+            f"radial_knots={self.radial_knots}, profile={self.profile}"
+        )
+

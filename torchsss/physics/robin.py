@@ -1,0 +1,233 @@
+"""The exact diffusion profile of a homogeneous half-space with the Robin boundary.
+
+For ``-D lap(phi) + sigma_a phi = delta(x - (0, 0, z0))`` in ``z > 0`` with the partial-current
+(Robin) boundary ``phi - 2 A D dphi/dz = 0`` at ``z = 0``, the order-0 Hankel transform gives, with
+``mu(k) = sqrt(k^2 + sigma_a / D)``, the exitance ``M = phi(r, 0) / (2 A)``:
+
+    M(r) = 1 / (2 pi) int_0^inf k J0(k r) e^{-mu z0} / (1 + 2 A D mu) dk      [mm^-2 per W]   (1)
+
+whose total is ``e^{-sigma_tr z0} / (1 + 2 A D sigma_tr)``. This is the profile that a
+finite-volume diffusion solver converges to (DESIGN.md, "measured facts"); the classical dipole
+(Jensen et al. 2001) approximates the boundary by an extrapolated one and an image source and is
+about 2x too high at r = 0 and 22% low at r = 2 mm for marble.
+
+Two forms live here:
+
+- the reference, (1) by Gauss-Legendre quadrature in numpy (``robin_halfspace_exitance``), slow
+  and accurate to ~1e-10 relative where ``M`` is not vanishingly small;
+- ``robin_rd``, differentiable torch: the classical dipole times a tabulated smooth correction,
+
+      R_robin(r) = R_dipole(r) exp(q(r sigma_t', sigma_tr / sigma_t', A))                  (2)
+
+  with ``q`` the log ratio on a dimensionless grid (with ``sigma_t' = 1`` the profile depends on
+  ``rho = r sigma_t'``, ``s = sigma_tr / sigma_t' = sqrt(3 (1 - alpha'))`` and ``A`` only, and
+  ``M(r) = sigma_t'^2 m(rho; s, A)``), interpolated trilinearly in
+  ``(log1p(rho / RHO_SCALE), s, A)``. The dipole carries the exponential decay and the
+  ``sigma_a``/``sigma_s'`` dependence exactly, so the interpolated part is smooth and O(1); beyond
+  the table's ``rho`` range (or where ``M`` underflows the quadrature) the ratio is held at its
+  last value, which is its far-field limit. The table ships as ``tables/robin_q.npz``;
+  ``scripts/make_robin_table.py`` regenerates it and states its accuracy.
+
+Imports only ``torchsss._checks`` and ``torchsss.physics`` (optics, dipole).
+
+References:
+    Haskell et al. 1994, JOSA A 11(10), eqs. 11-13 (the same boundary problem, in cylindrical
+    coordinates; here solved by the Hankel transform and quadrature).
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.special import j0, roots_legendre
+
+from torchsss._checks import TorchSSSValueError
+
+__all__ = [
+    "robin_halfspace_exitance",
+    "robin_halfspace_total",
+    "robin_rd",
+    "robin_table",
+    "build_robin_table",
+    "TABLE_PATH",
+]
+
+TABLE_PATH = Path(__file__).with_name("tables") / "robin_q.npz"
+# rho = r sigma_t' grid: uniform in log1p(rho / RHO_SCALE), so the near field (rho < 1, where the
+# boundary matters most) is sampled finely.
+RHO_SCALE = 0.05
+
+
+def robin_halfspace_exitance(r, sigma_a: float, sigma_s_prime: float, A: float,
+                             z0: float | None = None, nodes: int = 24,
+                             decay: float = 45.0) -> np.ndarray:
+    """Exact exitance (1) of the Robin-boundary half-space for a unit point source at depth ``z0``.
+
+    Args:
+        r: radial distances [mm], any shape (float64 result of the same shape).
+        sigma_a, sigma_s_prime: coefficients [mm^-1].
+        A: boundary factor (1 + F_dr) / (1 - F_dr).
+        z0: source depth [mm]; default one reduced mean free path ``1 / sigma_t'``.
+        nodes: Gauss-Legendre nodes per panel; panels are at most a quarter period of
+            ``J0(k r_max)`` wide (``r_max`` per group of 64 radii) and at most ``0.25 / z0``.
+        decay: the integral is truncated where ``e^{-k z0} = e^{-decay}``.
+
+    Returns:
+        ``M(r)`` [mm^-2 per unit source power].
+    """
+    fn = "robin_halfspace_exitance"
+    for name, v in (("sigma_a", sigma_a), ("sigma_s_prime", sigma_s_prime), ("A", A)):
+        if not (np.isfinite(v) and v > 0):
+            raise TorchSSSValueError(f"{fn}(): {name} must be > 0; got {v}")
+    sigma_t = sigma_a + sigma_s_prime
+    D = 1.0 / (3.0 * sigma_t)
+    z0 = 1.0 / sigma_t if z0 is None else float(z0)
+    if not (np.isfinite(z0) and z0 > 0):
+        raise TorchSSSValueError(f"{fn}(): z0 must be > 0; got {z0}")
+    r = np.asarray(r, dtype=np.float64)
+    flat = np.abs(r.ravel())
+    order = np.argsort(flat)
+    k_max = decay / z0
+    x, w = roots_legendre(nodes)
+    out = np.empty(flat.shape)
+    for s in range(0, flat.size, 64):
+        idx = order[s:s + 64]
+        rmax = max(float(flat[idx].max()), 1e-9)
+        width = min(0.5 * np.pi / rmax, 0.25 / z0)
+        n_panels = int(np.ceil(k_max / width))
+        edges = np.linspace(0.0, k_max, n_panels + 1)
+        half = 0.5 * (edges[1:] - edges[:-1])
+        mid = 0.5 * (edges[1:] + edges[:-1])
+        k = (mid[:, None] + half[:, None] * x[None, :]).ravel()
+        wk = (half[:, None] * w[None, :]).ravel()
+        mu = np.sqrt(k * k + sigma_a / D)
+        # transformed exitance M_hat(k) = e^{-mu z0} / (1 + 2 A D mu), times k dk / (2 pi)
+        g = wk * k * np.exp(-mu * z0) / (1.0 + 2.0 * A * D * mu) / (2.0 * np.pi)
+        out[idx] = j0(np.outer(flat[idx], k)) @ g
+    return out.reshape(r.shape)
+
+
+def robin_halfspace_total(sigma_a: float, sigma_s_prime: float, A: float,
+                          z0: float | None = None) -> float:
+    """Total exitant fraction ``int M(r) 2 pi r dr = e^{-sigma_tr z0} / (1 + 2 A D sigma_tr)``."""
+    sigma_t = sigma_a + sigma_s_prime
+    D = 1.0 / (3.0 * sigma_t)
+    z0 = 1.0 / sigma_t if z0 is None else float(z0)
+    sigma_tr = np.sqrt(sigma_a / D)
+    return float(np.exp(-sigma_tr * z0) / (1.0 + 2.0 * A * D * sigma_tr))
+
+
+def _dipole_dimensionless(rho: np.ndarray, s: float, A: float) -> np.ndarray:
+    """Classical dipole at ``sigma_t' = 1`` (``z_r = 1``, ``D = 1/3``, ``sigma_tr = s``)."""
+    alpha_prime = 1.0 - s * s / 3.0
+    z_r, z_v = 1.0, 1.0 + 4.0 * A / 3.0
+    d_r, d_v = np.sqrt(rho * rho + z_r * z_r), np.sqrt(rho * rho + z_v * z_v)
+    return alpha_prime / (4 * np.pi) * (z_r * (1 + s * d_r) * np.exp(-s * d_r) / d_r**3
+                                        + z_v * (1 + s * d_v) * np.exp(-s * d_v) / d_v**3)
+
+
+def build_robin_table(n_rho: int = 112, rho_max: float = 400.0, s_max: float = 1.2,
+                      n_s: int = 49, A_range=(1.0, 6.0), n_A: int = 11,
+                      floor: float = 1e-13, progress=None) -> dict:
+    """Tabulate ``q = log(M_robin / M_dipole)`` (2) on the dimensionless grid.
+
+    Where the dipole falls below ``floor`` times its value at ``rho = 0`` the quadrature of (1)
+    is no longer accurate (cancellation), and ``q`` is held at the last accurate value.
+
+    Returns:
+        ``{"u": (n_rho,), "s": (n_s,), "A": (n_A,), "q": (n_rho, n_s, n_A), "rho_scale"}``;
+        ``s`` is uniform on ``[0, s_max]`` (``s = 0``, no absorption, is evaluated at 1e-4).
+    """
+    u = np.linspace(0.0, np.log1p(rho_max / RHO_SCALE), n_rho)
+    rho = RHO_SCALE * np.expm1(u)
+    s_grid = np.linspace(0.0, s_max, n_s)
+    A_grid = np.linspace(A_range[0], A_range[1], n_A)
+    q = np.empty((n_rho, n_s, n_A))
+    for i, s_i in enumerate(s_grid):
+        s = max(float(s_i), 1e-4)
+        for j, A in enumerate(A_grid):
+            dip = _dipole_dimensionless(rho, s, A)
+            ok = dip >= floor * dip[0]
+            m = robin_halfspace_exitance(rho[ok], s * s / 3.0, 1.0 - s * s / 3.0, float(A))
+            qq = np.log(m / dip[ok])
+            q[:, i, j] = np.concatenate([qq, np.full(int((~ok).sum()), qq[-1])])
+        if progress is not None:
+            progress(i + 1, n_s)
+    return {"u": u, "s": s_grid, "A": A_grid, "q": q, "rho_scale": np.float64(RHO_SCALE)}
+
+
+@functools.lru_cache(maxsize=8)
+def robin_table(dtype: torch.dtype = torch.float64, device: str = "cpu") -> dict:
+    """The shipped table as tensors: ``u``, ``s``, ``A`` axes and ``q`` (cached)."""
+    if not TABLE_PATH.is_file():
+        raise FileNotFoundError(
+            f"robin_table(): the Robin profile table {TABLE_PATH} is missing; regenerate it with "
+            "`python scripts/make_robin_table.py`"
+        )
+    with np.load(TABLE_PATH) as z:
+        return {k: torch.as_tensor(np.asarray(z[k]), dtype=dtype, device=device)
+                for k in ("u", "s", "A", "q", "rho_scale")}
+
+
+def _axis(x: torch.Tensor, grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Lower cell index and fraction of ``x`` on a uniform ``grid`` (clamped to its ends)."""
+    n = grid.shape[0]
+    step = (grid[-1] - grid[0]) / (n - 1)
+    t = torch.clamp((x - grid[0]) / step, 0.0, n - 1.0)
+    i0 = torch.clamp(torch.floor(t.detach()), max=n - 2.0)
+    return i0.long(), t - i0
+
+
+def robin_log_ratio(rho, s, A) -> torch.Tensor:
+    """``q(rho, s, A) = log(M_robin / M_dipole)``, trilinear in the table (2); broadcasts."""
+    rho, s, A = torch.broadcast_tensors(rho, s, A)
+    T = robin_table(rho.dtype, str(rho.device))
+    iu, fu = _axis(torch.log1p(rho / T["rho_scale"]), T["u"])
+    i_s, fs = _axis(s, T["s"])
+    iA, fA = _axis(A, T["A"])
+    q = T["q"]
+    n_s, n_A = q.shape[1], q.shape[2]
+    flat = q.reshape(-1)
+    out = torch.zeros_like(fu)
+    for du, wu in ((0, 1 - fu), (1, fu)):
+        for ds, ws in ((0, 1 - fs), (1, fs)):
+            for dA, wA in ((0, 1 - fA), (1, fA)):
+                idx = ((iu + du) * n_s + (i_s + ds)) * n_A + (iA + dA)
+                out = out + wu * ws * wA * flat[idx.reshape(-1)].reshape(idx.shape)
+    return out
+
+
+def robin_rd(r, sigma_a, sigma_s_prime, eta, fresnel: str = "polynomial") -> torch.Tensor:
+    """Exact Robin-boundary half-space profile ``R_d(r)`` [mm^-2 per unit flux entering].
+
+    The source sits one reduced mean free path ``1 / sigma_t'`` deep, as in the dipole; ``A``
+    comes from :func:`torchsss.physics.optics.boundary_factor_A` with ``fresnel``. Evaluated as
+    (2): the classical dipole times the tabulated log ratio, so it is differentiable in ``r``,
+    ``sigma_a``, ``sigma_s'`` and ``eta`` (the ratio's part of the gradient is that of the
+    trilinear interpolant). Elementwise; broadcasts; keeps the input dtype and device.
+
+    Args:
+        r: distances [mm].
+        sigma_a, sigma_s_prime: coefficients [mm^-1] (> 0).
+        eta: relative index of refraction.
+        fresnel: ``"polynomial"`` or ``"exact"`` F_dr (the table is indexed by ``A`` itself).
+    """
+    from torchsss.physics.dipole import dipole_rd
+    from torchsss.physics.optics import boundary_factor_A
+
+    R_dip = dipole_rd(r, sigma_a, sigma_s_prime, eta, fresnel=fresnel)
+    dt, dev = R_dip.dtype, R_dip.device
+
+    def t(x):
+        return x.to(dt) if isinstance(x, torch.Tensor) else torch.as_tensor(x, dtype=dt,
+                                                                                device=dev)
+
+    r_, sa, ssp = t(r), t(sigma_a), t(sigma_s_prime)
+    sigma_t = sa + ssp
+    # s = sigma_tr / sigma_t' = sqrt(3 sigma_a / sigma_t')
+    s = torch.sqrt(3.0 * sa / sigma_t + torch.finfo(dt).tiny)
+    A = boundary_factor_A(t(eta), method=fresnel)
+    return R_dip * torch.exp(robin_log_ratio(r_ * sigma_t, s, A))
