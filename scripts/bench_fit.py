@@ -1,18 +1,22 @@
 """Fit benchmark on the simulator's built-in inhomogeneous object.
 
-Fits three models to the same impulses with the same held-out laser positions and prints, for
-each, the held-out relative L2 error against the noiseless truth (per impulse over all valid
-texels, averaged; against the observation over observed texels when the data have no truth, and
-the output says which: ``holdout_rel_l2_truth`` is only set when a truth exists), the
-recovered-map correlations with the truth and the fit time:
+Fits three models to the same impulses with the same held-out laser positions, all with the
+config's profile (``model.profile``, default ``robin``), and prints, for each, the held-out
+relative L2 error against the noiseless truth (per impulse over all valid texels, averaged; also
+over the texels >= 2 mm from the hit; against the observation over observed texels when the data
+have no truth, and the output says which: ``holdout_rel_l2_truth`` is only set when a truth
+exists), the recovered-map correlations with the truth and the fit time:
 
-1. the best homogeneous dipole (one sigma_a, sigma_s' per channel and eta, through the same
-   hierarchical operator, no learned corrections);
+1. the best homogeneous model (one sigma_a, sigma_s' per channel and eta, through the same
+   hierarchical operator and profile, no learned corrections);
 2. the physical prior alone (per-texel sigma_a, sigma_s' maps and eta, no learned corrections);
-3. the full model (maps + every learned log-space correction).
+3. the full model (maps + the default learned log-space corrections);
+4. the oracle (simulated data only): the prior with the TRUE maps and eta, not fitted, which says
+   what the profile allows.
 
-Targets (issue 6): full <= 5 % held-out error and >= 3x below the homogeneous dipole, the prior
-between them, and the full fit under 5 minutes on 2 CPU cores.
+Targets (issue 12): full <= 5 % held-out error over the face and <= 10 % beyond 2 mm, >= 3x
+below the homogeneous model, full < prior < homogeneous, and the full fit under 5 minutes on 2
+CPU cores.
 
     .venv/bin/python scripts/bench_fit.py --data /tmp/marble      # simulates it when missing
     .venv/bin/python scripts/bench_fit.py --data DIR --config FIT.toml --json
@@ -35,10 +39,36 @@ PRIOR = {"model": {"residuals": False}}
 HOMOGENEOUS = {"model": {"residuals": False, "homogeneous": True}}
 
 
+def _summary(name, model, res_eval, seconds, build_s, steps, n_train, n_hold):
+    def mean(v):
+        return sum(v) / len(v) if v else None
+
+    ho_obs, ho_truth = res_eval["rel_l2_observed"], res_eval["rel_l2_truth"]
+    return {
+        "name": name,
+        # against the noiseless truth (all valid texels) only when the data have one
+        "holdout_rel_l2_truth": mean(ho_truth) if ho_truth else None,
+        "holdout_rel_l2_truth_max": max(ho_truth) if ho_truth else None,
+        # the same over texels >= far_mm from the hit
+        "holdout_rel_l2_truth_far": mean(res_eval["rel_l2_truth_far"] or []),
+        # against the noisy observation (observed texels), always
+        "holdout_rel_l2_observed": mean(ho_obs),
+        "holdout_rel_l2_observed_max": max(ho_obs),
+        "holdout_rel_l2_observed_far": mean(res_eval["rel_l2_observed_far"]),
+        "fit_seconds": seconds,
+        "build_seconds": build_s,
+        "steps": steps,
+        "eta": float(model.prior.eta().detach()),
+        "profile": model.prior.profile,
+        "n_train": n_train,
+        "n_holdout": n_hold,
+    }
+
+
 def run_one(name, ds, cfg, progress):
     import torch
 
-    from torchsss.fit import build_model, fit, load_impulses, make_split
+    from torchsss.fit import build_model, evaluate, fit, load_impulses, make_split
     from torchsss.fit.report import map_correlations, truth_maps
 
     if cfg.threads:
@@ -48,25 +78,18 @@ def run_one(name, ds, cfg, progress):
     build_s = time.perf_counter() - t0
     data = load_impulses(ds, model.valid_index)
     train, hold = make_split(data, cfg.holdout_fraction, cfg.seed)
-    res = fit(model, data, cfg, train=train, holdout=hold, build=build, progress=progress)
     truth = truth_maps(ds)
-    ho_obs = res.holdout_eval["rel_l2_observed"]
-    ho_truth = res.holdout_eval["rel_l2_truth"]
-    out = {
-        "name": name,
-        # against the noiseless truth (all valid texels) only when the data have one
-        "holdout_rel_l2_truth": sum(ho_truth) / len(ho_truth) if ho_truth else None,
-        "holdout_rel_l2_truth_max": max(ho_truth) if ho_truth else None,
-        # against the noisy observation (observed texels), always
-        "holdout_rel_l2_observed": sum(ho_obs) / len(ho_obs),
-        "holdout_rel_l2_observed_max": max(ho_obs),
-        "fit_seconds": res.seconds,
-        "build_seconds": build_s,
-        "steps": res.steps,
-        "eta": float(model.prior.eta().detach()),
-        "n_train": len(train),
-        "n_holdout": len(hold),
-    }
+    if name == "oracle":
+        # the physical prior with the TRUE maps and eta, not fitted: what the profile allows
+        with torch.no_grad():
+            model.prior.log_sigma_a.copy_(truth["sigma_a"].log())
+            model.prior.log_sigma_s_prime.copy_(truth["sigma_s_prime"].log())
+            model.prior.log_eta_minus_1.fill_(float(torch.log(torch.tensor(truth["eta"] - 1.0))))
+        return _summary(name, model, evaluate(model, data, hold), 0.0, build_s, 0, len(train),
+                        len(hold)), None, data
+    res = fit(model, data, cfg, train=train, holdout=hold, build=build, progress=progress)
+    out = _summary(name, model, evaluate(model, data, hold), res.seconds, build_s, res.steps,
+                   len(train), len(hold))
     if truth is not None and not model.prior.homogeneous:
         vis = data.mask.any(0)
         out["maps_observed_texels"] = map_correlations(model, truth, vis)
@@ -80,7 +103,8 @@ def main(argv=None) -> int:
     ap.add_argument("--config", help="FIT.toml for the full model (baselines override it)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = config/default)")
     ap.add_argument("--report", help="write the full model's report (PNG + JSON) here")
-    ap.add_argument("--only", choices=["homogeneous", "prior", "full"], action="append")
+    ap.add_argument("--only", choices=["homogeneous", "prior", "full", "oracle"],
+                    action="append")
     ap.add_argument("--progress", action="store_true")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
@@ -100,10 +124,15 @@ def main(argv=None) -> int:
     base = load_config(args.config)
     if args.threads:
         base.threads = args.threads
-    runs = {"homogeneous": HOMOGENEOUS, "prior": PRIOR, "full": FULL}
+    runs = {"homogeneous": HOMOGENEOUS, "prior": PRIOR, "full": FULL, "oracle": PRIOR}
     results = {}
+    from torchsss.fit.report import truth_maps
+
+    has_maps = truth_maps(ds) is not None and ds.manifest.get("eta") is not None
     for name, over in runs.items():
         if args.only and name not in args.only:
+            continue
+        if name == "oracle" and not has_maps:
             continue
         cfg = load_config(overrides=merge_config(base.to_dict(), over))
         results[name], res, data = run_one(name, ds, cfg, args.progress)
@@ -116,6 +145,7 @@ def main(argv=None) -> int:
     # The targets are set against the truth; data without one are scored against the observation
     # (noise included), and the summary says which.
     has_truth = all(r["holdout_rel_l2_truth"] is not None for r in results.values())
+    summary["profile"] = next(iter(results.values()))["profile"] if results else None
     ref = "truth" if has_truth else "observed"
     key = f"holdout_rel_l2_{ref}"
     summary["holdout_reference"] = ref
@@ -136,10 +166,12 @@ def main(argv=None) -> int:
         return 0
     print(f"data {root}: {len(ds)} impulses, texture {ds.texture_size[0]}x{ds.texture_size[1]}")
     label = f"held-out rel L2 ({ref})"
-    print(f"{'model':12s} {label:>27s} {'max':>7s} {'vs observed':>12s} "
+    print(f"{'model':12s} {label:>27s} {'max':>7s} {'>= 2 mm':>8s} {'vs observed':>12s} "
           f"{'eta':>6s} {'fit s':>7s}")
     for name, r in results.items():
-        print(f"{name:12s} {r[key]:27.4f} {r[key + '_max']:7.3f} "
+        far = r[key + "_far"]
+        far_s = f"{far:8.4f}" if far is not None else f"{'-':>8s}"
+        print(f"{name:12s} {r[key]:27.4f} {r[key + '_max']:7.3f} {far_s} "
               f"{r['holdout_rel_l2_observed']:12.4f} {r['eta']:6.3f} "
               f"{r['fit_seconds'] + r['build_seconds']:7.1f}")
     for name, r in results.items():

@@ -114,7 +114,8 @@ def _make_model(geo, split, residuals, homogeneous, C, seed, scale, radial_knots
     ssp = torch.tensor([1.0, 2.0, 1.5][:C], dtype=DT)
     prior = PhysicalPrior(sa, ssp, 1.3, N, split, homogeneous=homogeneous,
                           radial_scale_mm=0.5, radial_max_mm=10.0,
-                          radial_knots=radial_knots if residuals else 0).to(DT)
+                          radial_knots=radial_knots if residuals else 0,
+                          profile=PROFILE).to(DT)
     u, v = all_pairs_beyond(geo["vertices"], split)
     glob = GlobalTransfer(prior, geo["valid_index"], geo["texture_size"], geo["texel_vertices"],
                           geo["texel_weights"], geo["area"], geo["vertices"], u, v,
@@ -152,9 +153,11 @@ def naive_radial(prior, d, c):
     return np.interp(x, knots, prior.radial[c].detach().numpy())
 
 
-# The naive references evaluate the prior's own profile (the model's default, robin) point by
-# point; the profiles themselves are tested against their references in test_robin/test_dipole.
-PROFILE = "robin"
+# The fixture models use the dipole: the naive loops below evaluate the prior's own profile point
+# by point, and the closed-form dipole keeps them fast (the tabulated Robin profile costs ~0.3 ms
+# a scalar call). The profiles are tested against their references in test_robin/test_dipole,
+# and the prior's dispatch to them in test_model_prior.
+PROFILE = "dipole"
 
 
 def rd(d, sa, ssp, eta, profile=PROFILE):
@@ -195,9 +198,9 @@ def naive_local(model, E):
                 if abs(dy) <= 1 and abs(dx) <= 1:
                     w = sum(wi * rd(math.sqrt(max(d * d + 2 * d * h * (ai * cphi + bi * sphi)
                                                   + h * h * (ai * ai + bi * bi), 0.0)), sa, ssp,
-                                       eta) for ai, bi, wi in nodes)
+                                       eta, prior.profile) for ai, bi, wi in nodes)
                 else:
-                    w = rd(d, sa, ssp, eta)
+                    w = rd(d, sa, ssp, eta, prior.profile)
                 lr = naive_radial(prior, d, c) + (0.0 if res is None else res[c, t, j])
                 out[:, c, t] += w * math.exp(lr) * Ev[:, c, s]
     return out
@@ -225,7 +228,8 @@ def naive_global(model, E):
         for p in range(g.n_pairs):
             u, v = int(g.pair_u[p]), int(g.pair_v[p])
             d = float(np.linalg.norm(verts[u] - verts[v]))
-            val = rd(d, math.exp(0.5 * (lav[u] + lav[v])), math.exp(0.5 * (lsv[u] + lsv[v])), eta)
+            val = rd(d, math.exp(0.5 * (lav[u] + lav[v])), math.exp(0.5 * (lsv[u] + lsv[v])), eta,
+                     prior.profile)
             lr = naive_radial(prior, d, c)
             if g.vertex_residual is not None:
                 lr += float(g.vertex_residual[c, u] + g.vertex_residual[c, v])

@@ -32,7 +32,8 @@ class TestGlobalTransfer:
     def test_pairs_must_lie_beyond_the_split(self):
         geo = plane_geometry()
         N = geo["valid_index"].numel()
-        prior = PhysicalPrior(torch.tensor([0.01]), torch.tensor([1.0]), 1.3, N, 1.5)
+        prior = PhysicalPrior(torch.tensor([0.01]), torch.tensor([1.0]), 1.3, N, 1.5,
+                                  profile="dipole")
         args = (prior, geo["valid_index"], geo["texture_size"], geo["texel_vertices"],
                 geo["texel_weights"], geo["area"], geo["vertices"])
         with pytest.raises(ValueError, match=r"farther apart than split_radius_mm=1.5"):

@@ -89,7 +89,8 @@ class TestHierarchicalTransfer:
     def test_a_term_on_its_own_owns_its_prior(self):
         geo = plane_geometry()
         N = geo["valid_index"].numel()
-        prior = PhysicalPrior(torch.tensor([0.01]), torch.tensor([1.0]), 1.3, N, 1.0)
+        prior = PhysicalPrior(torch.tensor([0.01]), torch.tensor([1.0]), 1.3, N, 1.0,
+                                  profile="dipole")
         loc = LocalTransfer(prior, geo["valid_index"], geo["texture_size"], geo["position"],
                             geo["area"], geo["neighbours"])
         assert loc.prior is prior and "prior.log_sigma_a" in loc.state_dict()

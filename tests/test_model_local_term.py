@@ -64,7 +64,8 @@ class TestLocalTransfer:
         nb[5, 0] = nb[5, 1]  # the table lists texel nb[5, 1] twice for texel 5
         N = nb.shape[0]
         with default_dtype(DT):
-            prior = PhysicalPrior(torch.tensor([0.01]), torch.tensor([1.0]), 1.3, N, 1.0)
+            prior = PhysicalPrior(torch.tensor([0.01]), torch.tensor([1.0]), 1.3, N, 1.0,
+                                  profile="dipole")
             loc = LocalTransfer(prior, geo["valid_index"], geo["texture_size"], geo["position"],
                                 geo["area"], nb, texel_residual=False)
         assert int(loc.table[5, 0]) == -1 and int(loc.table[5, 1]) == int(nb[5, 1])
@@ -80,7 +81,8 @@ class TestLocalTransfer:
     def test_errors(self):
         geo = plane_geometry(H=4, W=4, k=3)
         N = geo["valid_index"].numel()
-        prior = PhysicalPrior(torch.tensor([0.01]), torch.tensor([1.0]), 1.3, N, 1.0)
+        prior = PhysicalPrior(torch.tensor([0.01]), torch.tensor([1.0]), 1.3, N, 1.0,
+                                  profile="dipole")
         args = (prior, geo["valid_index"], geo["texture_size"], geo["position"], geo["area"])
         with pytest.raises(ValueError, match=r"k\*k columns for an odd k; got 4"):
             LocalTransfer(*args, geo["neighbours"][:, :4])

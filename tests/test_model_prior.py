@@ -103,3 +103,22 @@ class TestPhysicalPrior:
         args.update(kw)
         with pytest.raises(ValueError, match=msg):
             PhysicalPrior(**args)
+
+
+class TestProfileDispatch:
+    def test_the_prior_evaluates_its_profile(self):
+        from torchsss.physics.robin import robin_rd
+
+        r = torch.tensor([0.0, 0.7, 3.0], dtype=DT)
+        for profile, ref in (("robin", robin_rd), ("dipole", dipole.dipole_rd)):
+            p = PhysicalPrior(torch.tensor([0.01]), torch.tensor([1.0]), 1.4, 5, 1.0,
+                              profile=profile).to(DT)
+            assert p.profile == profile
+            assert torch.allclose(p.rd(r, 0.02, 1.3), ref(r, 0.02, 1.3, p.eta()), rtol=1e-12)
+            got = p.footprint_rd(r, 0.5, 1.0, 0.0, 0.02, 1.3, samples=4)
+            want = footprint_rd(r, 0.5, 1.0, 0.0, 0.02, 1.3, p.eta(), 4, profile)
+            assert torch.allclose(got, want, rtol=1e-12)
+
+    def test_robin_is_the_default(self):
+        p = PhysicalPrior(torch.tensor([0.01]), torch.tensor([1.0]), 1.4, 5, 1.0)
+        assert p.profile == "robin" and "profile=robin" in repr(p)

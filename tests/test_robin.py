@@ -60,6 +60,14 @@ class TestRobinRd:
         assert out.dtype == torch.float32 and out.shape == (7, 2)
         assert torch.isfinite(out).all() and (out > 0).all()
 
+    def test_several_eta_values_at_once(self):
+        r = torch.tensor([0.0, 0.4, 2.0], dtype=DT)
+        eta = torch.tensor([1.3, 1.4, 1.3], dtype=DT)
+        both = robin.robin_rd(r, 0.01, 1.5, eta)
+        for i in range(3):
+            one = robin.robin_rd(r[i:i + 1], 0.01, 1.5, float(eta[i]))
+            assert float(both[i]) == pytest.approx(float(one[0]), rel=1e-12)
+
     def test_bad_coefficients_name_the_problem(self):
         with pytest.raises(ValueError, match="sigma_s_prime"):
             robin.robin_rd(torch.tensor([1.0]), 0.01, -1.0, 1.4)

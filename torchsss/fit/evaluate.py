@@ -45,17 +45,26 @@ def predict(model: HierarchicalTransfer, data, idx=None, chunk: int = 32):
 
 
 @torch.no_grad()
-def evaluate(model: HierarchicalTransfer, data, idx=None) -> dict:
+def evaluate(model: HierarchicalTransfer, data, idx=None, far_mm: float = 2.0) -> dict:
     """Per-impulse relative L2 errors of ``idx`` (default all): against the observation over
-    observed texels, and against the noiseless truth over all valid texels when present."""
+    observed texels, and against the noiseless truth over all valid texels when present; the
+    ``_far`` variants count only texels at least ``far_mm`` [mm] from the hit (straight-line
+    distance between texel centres), where the far field, not the source's footprint, decides.
+    """
     idx = list(range(len(data))) if idx is None else list(idx)
     if not idx:
-        return {"ids": [], "rel_l2_observed": [], "rel_l2_truth": None}
+        return {"ids": [], "rel_l2_observed": [], "rel_l2_truth": None,
+                "rel_l2_observed_far": [], "rel_l2_truth_far": None}
     pred = predict(model, data, idx)
     sel = torch.as_tensor(idx, dtype=torch.long)
     obs = relative_l2(pred, data.response[sel], data.mask[sel])
+    pos = model.local.position.detach().cpu().to(torch.float64)
+    far = torch.cdist(pos[data.texel[sel]], pos) >= far_mm
+    obs_far = relative_l2(pred, data.response[sel], data.mask[sel] & far)
     out = {"ids": [data.ids[i] for i in idx], "channel": data.channel[sel].tolist(),
-           "rel_l2_observed": obs.tolist(), "rel_l2_truth": None}
+           "rel_l2_observed": obs.tolist(), "rel_l2_truth": None,
+           "rel_l2_observed_far": obs_far.tolist(), "rel_l2_truth_far": None, "far_mm": far_mm}
     if data.truth is not None:
         out["rel_l2_truth"] = relative_l2(pred, data.truth[sel]).tolist()
+        out["rel_l2_truth_far"] = relative_l2(pred, data.truth[sel], far).tolist()
     return out

@@ -172,31 +172,37 @@ def robin_table(dtype: torch.dtype = torch.float64, device: str = "cpu") -> dict
                 for k in ("u", "s", "A", "q", "rho_scale")}
 
 
-def _axis(x: torch.Tensor, grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Lower cell index and fraction of ``x`` on a uniform ``grid`` (clamped to its ends)."""
-    n = grid.shape[0]
-    step = (grid[-1] - grid[0]) / (n - 1)
-    t = torch.clamp((x - grid[0]) / step, 0.0, n - 1.0)
-    i0 = torch.clamp(torch.floor(t.detach()), max=n - 2.0)
-    return i0.long(), t - i0
-
-
 def robin_log_ratio(rho, s, A) -> torch.Tensor:
-    """``q(rho, s, A) = log(M_robin / M_dipole)``, trilinear in the table (2); broadcasts."""
+    """``q(rho, s, A) = log(M_robin / M_dipole)`` interpolated in the table (2); broadcasts.
+
+    ``A`` is one value in practice (a global ``eta``), so the table is first interpolated
+    linearly along ``A`` to a small ``(n_rho, n_s)`` slice (per distinct ``A``), then sampled
+    bilinearly in ``(log1p(rho / RHO_SCALE), s)`` by ``grid_sample`` (one fused op: no per-corner
+    index tensors, so memory stays at the size of the output). Coordinates beyond the grid are
+    clamped to its border (the ratio's far-field limit; ``s`` and ``A`` beyond the table).
+    """
     rho, s, A = torch.broadcast_tensors(rho, s, A)
     T = robin_table(rho.dtype, str(rho.device))
-    iu, fu = _axis(torch.log1p(rho / T["rho_scale"]), T["u"])
-    i_s, fs = _axis(s, T["s"])
-    iA, fA = _axis(A, T["A"])
-    q = T["q"]
-    n_s, n_A = q.shape[1], q.shape[2]
-    flat = q.reshape(-1)
-    out = torch.zeros_like(fu)
-    for du, wu in ((0, 1 - fu), (1, fu)):
-        for ds, ws in ((0, 1 - fs), (1, fs)):
-            for dA, wA in ((0, 1 - fA), (1, fA)):
-                idx = ((iu + du) * n_s + (i_s + ds)) * n_A + (iA + dA)
-                out = out + wu * ws * wA * flat[idx.reshape(-1)].reshape(idx.shape)
+    q, u, sg, Ag = T["q"], T["u"], T["s"], T["A"]
+    u_x = torch.log1p(rho / T["rho_scale"])
+    # grid_sample coordinates in [-1, 1] (align_corners=True maps them onto the end knots)
+    gy = 2.0 * (u_x - u[0]) / (u[-1] - u[0]) - 1.0
+    gx = 2.0 * (s - sg[0]) / (sg[-1] - sg[0]) - 1.0
+    A_vals = torch.unique(A.detach())
+    out = torch.empty_like(u_x)
+    for a in A_vals:
+        sel = A.detach() == a
+        a_t = A[sel].reshape(-1)[:1].reshape(())  # keeps the graph to eta
+        n = Ag.shape[0]
+        tA = torch.clamp((a_t - Ag[0]) / (Ag[-1] - Ag[0]) * (n - 1), 0.0, n - 1.0)
+        i0 = int(torch.clamp(torch.floor(tA.detach()), max=n - 2))
+        f = tA - i0
+        q2 = q[:, :, i0] * (1 - f) + q[:, :, i0 + 1] * f  # (n_rho, n_s)
+        grid = torch.stack([gx[sel], gy[sel]], -1).reshape(1, 1, -1, 2)
+        val = torch.nn.functional.grid_sample(q2[None, None], grid, mode="bilinear",
+                                              padding_mode="border", align_corners=True)
+        out = out.masked_scatter(sel, val.reshape(-1)) if len(A_vals) > 1 else val.reshape(
+            u_x.shape)
     return out
 
 
