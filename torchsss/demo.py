@@ -6,8 +6,8 @@
    :func:`torchsss.simulate.simulate_dataset` into ``OUT/dataset``;
 2. **fit** the hierarchical transfer model (:func:`torchsss.fit.fit_dataset`) to the training
    impulses -> ``OUT/model.pt``; the held-out laser positions are in ``OUT/split.json``;
-3. **baseline**: a homogeneous dipole (one ``sigma_a``, ``sigma_s'`` per channel and ``eta``, no
-   learned corrections) fitted to the same training impulses and scored on the same held-out
+3. **baseline**: a homogeneous model with the same profile (one ``sigma_a``, ``sigma_s'`` per
+   channel and ``eta``, no learned corrections) fitted to the same training impulses and scored on the same held-out
    ones;
 4. **export** to ``OUT/model.onnx`` + ``OUT/model.json`` (verified in onnxruntime);
 5. **relight** with onnxruntime under a point light (plus an orbit GIF), a laser spot and a
@@ -157,7 +157,7 @@ def run_demo(out_dir="demo_out", *, quick: bool = False, settings: DemoSettings 
     heldout_obs = _mean(res.holdout_eval.get("rel_l2_observed"))
 
     # 3. homogeneous baseline on the same split
-    t = stage("homogeneous dipole baseline", 3)
+    t = stage("homogeneous baseline (same profile)", 3)
     ds = ImpulseDataset(out / "dataset")
     cfg_h = _fit_config(s, homogeneous=True)
     torch.manual_seed(s.seed)
@@ -262,7 +262,7 @@ def _report(out: Path, metrics: dict, hist: dict, hist_h: dict, lights: list[str
         y = [v if v is not None else math.nan for v in hist["holdout_truth_rel_l2"]]
         a.plot(hist["eval_step"], y, "o-", label="hierarchical")
     a.axhline(metrics["baseline_homogeneous_rel_l2"], color="C1", ls="--",
-              label="homogeneous dipole")
+              label="homogeneous (same profile)")
     a.set_xlabel("step")
     a.set_ylim(bottom=0)
     a.set_title("held-out rel L2 vs truth", fontsize=9)
