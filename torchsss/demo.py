@@ -7,8 +7,8 @@
 2. **fit** the hierarchical transfer model (:func:`torchsss.fit.fit_dataset`) to the training
    impulses -> ``OUT/model.pt``; the held-out laser positions are in ``OUT/split.json``;
 3. **baseline**: a homogeneous model with the same profile (one ``sigma_a``, ``sigma_s'`` per
-   channel and ``eta``, no learned corrections) fitted to the same training impulses and scored on the same held-out
-   ones;
+   channel and ``eta``, no learned corrections) fitted to the same training impulses and scored
+   on the same held-out ones;
 4. **export** to ``OUT/model.onnx`` + ``OUT/model.json`` (verified in onnxruntime);
 5. **relight** with onnxruntime under a point light (plus an orbit GIF), a laser spot and a
    projected checker, each compared with the ground-truth simulator under the same illumination;
