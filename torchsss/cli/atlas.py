@@ -15,7 +15,7 @@ def register(subparsers) -> None:
             "into texel maps and write them to an .npz (keys: mask, position [mm], normal, "
             "area_mm2, face_id, barycentric, chart_id, uv, faces, vertices, vmapping, ...). "
             "MESH is a file (OBJ, PLY, STL, GLB/glTF, OFF; lengths in mm unless --scale) or "
-            "builtin:NAME (sphere, rounded_box, torus, thin_slab, plane)."
+            "builtin:NAME (sphere, rounded_box, torus, thin_slab, plate, plane)."
         ),
     )
     p.add_argument("mesh", metavar="MESH", help="mesh file, or builtin:NAME")

@@ -31,7 +31,7 @@ def register(subparsers) -> None:
         ),
     )
     p.add_argument("--object", default="sphere", metavar="NAME|MESH",
-                   help="built-in shape (sphere, rounded_box, torus, thin_slab) or a closed "
+                   help="built-in shape (sphere, rounded_box, torus, thin_slab, plate) or a closed "
                         "mesh file in mm (default sphere)")
     p.add_argument("--material", default="marble-veined", metavar="PRESET",
                    help="material field preset (default marble-veined); 'list' prints them")
@@ -57,8 +57,13 @@ def register(subparsers) -> None:
                    help="HDR camera electrons at saturation (default 1e6)")
     p.add_argument("--dynamic-range", type=float, default=1e6,
                    help="saturation / noise floor (default 1e6)")
-    p.add_argument("--headroom", type=float, default=1.0,
-                   help="saturation as a multiple of each impulse's brightest texel (default 1)")
+    p.add_argument("--headroom", type=float, default=1.25,
+                   help="saturation as a multiple of each impulse's brightest texel "
+                        "(default 1.25)")
+    p.add_argument("--near-field", choices=["analytic", "voxel"], default="analytic",
+                   help="analytic (default): the hit resolved exactly (Robin half-space "
+                        "solution plus a voxel-solved remainder, texels as footprint means); "
+                        "voxel: the plain voxel solve")
     p.add_argument("--workers", type=int, default=1,
                    help="wavelengths solved in parallel processes (default 1; ~1 GB each at "
                         "100k voxels)")
@@ -91,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
         voxel_mm=args.voxel_mm, texels_per_mm=args.texels_per_mm,
         wavelengths_nm=args.wavelengths, flux_w=args.flux_w, camera=cam,
         preview=not args.no_preview, progress=not args.quiet, workers=args.workers,
+        near_field=args.near_field,
     )
     if args.json:
         print_json(summary)

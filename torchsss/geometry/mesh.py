@@ -319,6 +319,10 @@ def _slab(size_mm, n_faces):
     return _rounded_box((size_mm, 0.6 * size_mm, t), 0.45 * t, _box_n(n_faces))
 
 
+def _plate(size_mm, n_faces):
+    return _rounded_box((size_mm, size_mm, 0.3 * size_mm), 0.0, _box_n(n_faces))
+
+
 def _plane(size_mm, n_faces):
     trimesh = _trimesh()
     n = max(1, round(math.sqrt(n_faces / 2)))
@@ -333,6 +337,7 @@ _BUILTINS = {
     "rounded_box": (_rounded, "box size x 0.75 size x 0.5 size, edges rounded at 0.1 size"),
     "torus": (_torus, "torus of outer diameter size_mm, tube diameter 0.3 size"),
     "thin_slab": (_slab, "thin plate size x 0.6 size x 0.05 size with rounded rims"),
+    "plate": (_plate, "flat block size x size x 0.3 size with sharp edges (a marble tile)"),
     "plane": (_plane, "open flat square size x size at z = 0, normal +z (a flat sample)"),
 }
 
@@ -349,7 +354,7 @@ def builtin(name: str, size_mm: float = 20.0, *, n_faces: int = 5000):
     """A procedural mesh for demos and tests, largest extent ``size_mm`` (mm).
 
     Args:
-        name: one of :func:`builtin_names` (sphere, rounded_box, torus, thin_slab, plane).
+        name: one of :func:`builtin_names` (sphere, rounded_box, torus, thin_slab, plate, plane).
         size_mm: largest extent in mm.
         n_faces: approximate number of triangles (the shape's own grid rounds it).
 

@@ -42,12 +42,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.special import j0, roots_legendre
+from scipy.special import j0, roots_laguerre, roots_legendre
 
 from torchsss._checks import TorchSSSValueError
 
 __all__ = [
     "robin_halfspace_exitance",
+    "robin_halfspace_fluence",
     "robin_halfspace_total",
     "robin_rd",
     "robin_table",
@@ -108,6 +109,71 @@ def robin_halfspace_exitance(r, sigma_a: float, sigma_s_prime: float, A: float,
         g = wk * k * np.exp(-mu * z0) / (1.0 + 2.0 * A * D * mu) / (2.0 * np.pi)
         out[idx] = j0(np.outer(flat[idx], k)) @ g
     return out.reshape(r.shape)
+
+
+def robin_halfspace_fluence(rho, z, sigma_a: float, sigma_s_prime: float, A: float,
+                            z0: float | None = None, nodes: int = 32):
+    """Fluence of the Robin-boundary half-space in the volume, and its gradient.
+
+    The Green's function of ``-D lap(phi) + sigma_a phi = delta(x - (0, 0, z0))`` in ``z > 0``
+    with ``phi - l dphi/dz = 0`` at ``z = 0``, ``l = 2 A D``, by images: the source, its mirror
+    image at ``-z0`` with the same sign, and a negative line of images beyond the mirror with
+    density ``(2 / l) e^{-s / l}``::
+
+        phi(rho, z) = G(R_-) + G(R_+) - 2 int_0^inf e^{-u} G(R_u) du,    G(R) = e^{-sigma_tr R} / (4 pi D R)   (3)
+
+    ``R_-^2 = rho^2 + (z - z0)^2``, ``R_+^2 = rho^2 + (z + z0)^2``, ``R_u^2 = rho^2 + (z + z0 +
+    l u)^2``. The line integral is taken by Gauss-Laguerre quadrature on a logarithmic split
+    (``u < 1`` by Gauss-Legendre in ``log``-spaced panels, the tail by Laguerre), accurate to
+    ~1e-6 relative. On the boundary ``phi(rho, 0) / (2 A)`` is the exitance (1).
+
+    Args:
+        rho: lateral distance from the source's axis [mm]; z: depth below the boundary [mm]
+            (``>= 0``); any broadcastable shapes.
+        sigma_a, sigma_s_prime, A: the medium [mm^-1] and boundary factor.
+        z0: source depth [mm], default ``1 / sigma_t'``.
+        nodes: quadrature nodes per panel.
+
+    Returns:
+        ``(phi, dphi_drho, dphi_dz)`` float64 arrays [W mm^-2 per W, and per mm]; singular
+        (inf) at the source itself.
+    """
+    fn = "robin_halfspace_fluence"
+    for name, v in (("sigma_a", sigma_a), ("sigma_s_prime", sigma_s_prime), ("A", A)):
+        if not (np.isfinite(v) and v > 0):
+            raise TorchSSSValueError(f"{fn}(): {name} must be > 0; got {v}")
+    sigma_t = sigma_a + sigma_s_prime
+    D = 1.0 / (3.0 * sigma_t)
+    sigma_tr = np.sqrt(sigma_a / D)
+    z0 = 1.0 / sigma_t if z0 is None else float(z0)
+    ell = 2.0 * A * D
+    rho, z = np.broadcast_arrays(np.asarray(rho, np.float64), np.asarray(z, np.float64))
+
+    def point(zz):
+        """G, dG/drho, dG/dz for a source on the axis at height -zz relative to z (zz = z - zs)."""
+        R = np.sqrt(rho * rho + zz * zz)
+        G = np.exp(-sigma_tr * R) / (4.0 * np.pi * D * R)
+        dG = -G * (sigma_tr + 1.0 / R) / R  # (dG/dR) / R
+        return G, dG * rho, dG * zz
+
+    phi, dr, dz = (a + b for a, b in zip(point(z - z0), point(z + z0), strict=True))
+    # line of images: 2 int_0^inf e^{-u} G(z + z0 + l u) du; the near part u in [0, 1] on
+    # geometric panels (the integrand varies on the scale (z + z0) / l there), the tail by Laguerre
+    x, w = roots_legendre(nodes)
+    edges = np.concatenate([[0.0], np.geomspace(1e-4, 1.0, 9)])
+    us, ws = [], []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        us.append(0.5 * (hi - lo) * x + 0.5 * (hi + lo))
+        ws.append(0.5 * (hi - lo) * w * np.exp(-us[-1]))
+    xl, wl = roots_laguerre(nodes)
+    us.append(1.0 + xl)
+    ws.append(wl * np.exp(-1.0))
+    for u, wu in zip(np.concatenate(us), np.concatenate(ws), strict=True):
+        G, gr, gz = point(z + z0 + ell * u)
+        phi = phi - 2.0 * wu * G
+        dr = dr - 2.0 * wu * gr
+        dz = dz - 2.0 * wu * gz
+    return np.asarray(phi), np.asarray(dr), np.asarray(dz)
 
 
 def robin_halfspace_total(sigma_a: float, sigma_s_prime: float, A: float,

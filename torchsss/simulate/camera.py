@@ -91,7 +91,8 @@ class HDRCamera:
     The merged HDR signal holds ``full_well_e`` photoelectrons at saturation; the read-noise
     floor is ``full_well_e / dynamic_range`` electrons (so the usable range is 1:dynamic_range).
     Exposure: saturation sits at ``headroom`` times the brightest noiseless texel of each impulse
-    (auto-exposure), or at the fixed ``saturation`` [W mm^-2] when given.
+    (auto-exposure; default 1.25, so noise rarely pushes the hit texel over full well and it is
+    measured, not masked), or at the fixed ``saturation`` [W mm^-2] when given.
 
     Per texel, with gain ``g = full_well_e / saturation`` [e per W mm^-2]:
     ``counts = Poisson(g * truth) + Normal(0, read_noise_e)``, ``measured = counts / g``.
@@ -102,7 +103,7 @@ class HDRCamera:
 
     full_well_e: float = 1.0e6
     dynamic_range: float = 1.0e6
-    headroom: float = 1.0
+    headroom: float = 1.25
     saturation: float | None = None
 
     def __post_init__(self):

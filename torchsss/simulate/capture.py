@@ -139,12 +139,13 @@ def simulate_dataset(out_dir, *, object: str = "sphere", material: str = "marble
                      texels_per_mm: float = 1.0, wavelengths_nm=DEFAULT_WAVELENGTHS_NM,
                      flux_w: float = 1.0e-3, camera: HDRCamera | None = None,
                      view_dirs=None, fresnel_method: str = "polynomial", preview: bool = True,
-                     progress: bool = True, workers: int = 1) -> dict:
+                     progress: bool = True, workers: int = 1,
+                     near_field: str = "analytic") -> dict:
     """Simulate laser impulses on an object and write an impulse dataset v1 folder.
 
     Args:
         out_dir: the dataset folder (created; an unfinished one with the same arguments resumes).
-        object: a built-in mesh name (``sphere``, ``rounded_box``, ``torus``, ``thin_slab``) or a
+        object: a built-in mesh name (``sphere``, ``rounded_box``, ``torus``, ``thin_slab``, ``plate``) or a
             closed mesh file (mm, times ``mesh_scale``).
         material: a field preset (:func:`torchsss.simulate.fields.preset_names`).
         impulses: laser hits per wavelength (blue noise over the visible texels).
@@ -160,6 +161,10 @@ def simulate_dataset(out_dir, *, object: str = "sphere", material: str = "marble
         progress: tqdm bar on stderr.
         workers: channels solved in parallel (forked processes; each holds one factorization,
             about 1 GB at 100k voxels). Results do not depend on it.
+        near_field: ``"analytic"`` (default) resolves the hit exactly: the Robin half-space
+            solution of the hit's medium plus a voxel-solved smooth remainder, texels read as
+            footprint means (:class:`~torchsss.simulate.surface.SurfaceSimulator`);
+            ``"voxel"`` is the plain voxel solve (the peak texel 10-80 % off at 0.5 mm).
 
     Returns:
         a summary dict (``root``, ``manifest``, counts, timings in s, voxel count).
@@ -183,7 +188,7 @@ def simulate_dataset(out_dir, *, object: str = "sphere", material: str = "marble
         "material": material, "seed": int(seed), "impulses_per_wavelength": int(impulses),
         "voxel_mm": float(voxel_mm), "texels_per_mm": float(texels_per_mm),
         "wavelengths_nm": wl, "flux_w": float(flux_w), "camera": cam.to_dict(),
-        "view_dirs": views, "fresnel_method": fresnel_method,
+        "view_dirs": views, "fresnel_method": fresnel_method, "near_field": near_field,
         "bounds_mm": np.asarray(mesh.bounds).tolist(), "field": field.describe(),
     }
     root.mkdir(parents=True, exist_ok=True)
@@ -229,7 +234,8 @@ def simulate_dataset(out_dir, *, object: str = "sphere", material: str = "marble
         _save_grid(grid_path, grid)
     timings["geometry_s"] = time.perf_counter() - t0
 
-    sim = SurfaceSimulator(grid, field, atlas, fresnel_method=fresnel_method)
+    sim = SurfaceSimulator(grid, field, atlas, fresnel_method=fresnel_method,
+                           near_field=near_field)
     H, W = sim.H, sim.W
     visible = visible_texels(atlas, mesh, views)
     # a texel the voxel surface cannot reach (no boundary face near it) has no truth: unseen
@@ -425,7 +431,9 @@ def ground_truth(dataset_dir) -> SurfaceSimulator:
                        bounds=cfg["bounds_mm"])
     grid = load_grid(root / "truth" / "voxels.npz")
     atlas = Atlas.load(root / "atlas.npz")
-    return SurfaceSimulator(grid, field, atlas, fresnel_method=cfg["fresnel_method"])
+    # datasets written before the analytic near field carry no key: they were plain voxel solves
+    return SurfaceSimulator(grid, field, atlas, fresnel_method=cfg["fresnel_method"],
+                            near_field=cfg.get("near_field", "voxel"))
 
 
 __all__ = ["simulate_dataset", "ground_truth", "load_object", "load_grid", "material_channels",

@@ -195,6 +195,12 @@ class VoxelGrid:
             vals = vals / tot[cols]
         return sp.csc_matrix((vals, (rows, cols)), shape=(self.num_voxels, len(p)))
 
+    def voxels_within(self, point, radius: float) -> np.ndarray:
+        """Sorted unknown numbers of the voxels whose centres lie within ``radius`` [mm] of
+        ``point (3,)`` [mm]."""
+        return np.sort(np.asarray(self._tree.query_ball_point(np.asarray(point, np.float64),
+                                                              float(radius)), dtype=np.int64))
+
     @functools.cached_property
     def _tree(self) -> cKDTree:
         return cKDTree(self.centers)

@@ -9,12 +9,33 @@ a material field and an :class:`~torchsss.geometry.atlas.Atlas`:
 - the diffusion solve gives the fluence; the boundary faces' exitance is carried to each texel by
   :meth:`~torchsss.simulate.diffusion.VoxelGrid.surface_readout`.
 
+Near the hit a voxel solve is not resolved (the source lies ``1/sigma_t'`` ~ 0.4 mm deep, under a
+voxel; the 0.5 mm grid puts the peak 10-80 % off). With ``near_field="analytic"`` (the default)
+an impulse is split into the exact Robin half-space solution ``phi_0`` of the hit's own medium
+(:func:`torchsss.physics.robin.robin_halfspace_fluence`, tangent plane at the hit) and a smooth
+remainder ``psi = phi - phi_0`` that the voxels do resolve:
+
+    L psi = -(L - L_0) phi_0 = div((D - D_0) grad phi_0) - (sigma_a - sigma_a0) phi_0   in the cells
+    psi + 2 A D dpsi/dn = -beta,  beta = phi_0 + 2 A D dphi_0/dn                       on the faces
+
+in the voxels within ``near_radius_mm`` of the hit (where ``phi_0`` satisfies ``L_0 phi_0 = q``
+exactly, the singular source leaves the discrete problem); beyond, the cells solve for ``phi``
+itself (``psi = phi - w phi_0`` with the window ``w`` = 0), so the split is exact algebra and only
+the smooth part is discretized. A texel within the window reads ``phi_0``'s exitance
+``-D dphi_0/dn`` as an exact average over its footprint (Gauss-Legendre on the texel's
+parallelogram in its triangle's plane, what a camera pixel integrates) plus the remainder's
+exitance read from the faces. On a flat face the split is exact (``beta`` vanishes where the
+medium is locally uniform); on a curved surface ``beta`` carries the difference from the tangent
+plane. :meth:`SurfaceSimulator.response` (broad illumination) stays a plain voxel solve.
+
 :meth:`SurfaceSimulator.response` applies this linear operator to any ``(B, C, H, W)`` texture (the
 relighting ground truth); :meth:`SurfaceSimulator.impulse_responses` is the single-texel case the
 datasets are made of. Both are the same operator, column by column.
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 import scipy.sparse as sp
@@ -41,7 +62,26 @@ class SurfaceSimulator:
     """
 
     def __init__(self, grid: VoxelGrid, field: MaterialField, atlas, *,
-                 fresnel_method: str = "polynomial", readout_radius_mm: float | None = None):
+                 fresnel_method: str = "polynomial", readout_radius_mm: float | None = None,
+                 near_field: str = "analytic", near_radius_mm: float | None = None,
+                 footprint_nodes: int = 8):
+        from torchsss._checks import check_choice
+
+        check_choice("SurfaceSimulator", "near_field", near_field, list(NEAR_FIELDS))
+        h = float(grid.pitch)
+        R = max(8.0, 16.0 * h) if near_radius_mm is None else near_radius_mm
+        if not (isinstance(R, (int, float)) and np.isfinite(R) and R > 4.0 * h):
+            raise TorchSSSValueError(
+                f"SurfaceSimulator(): near_radius_mm must be > 4 voxels ({4.0 * h:g} mm); got {R!r}"
+            )
+        if not (isinstance(footprint_nodes, int) and 1 <= footprint_nodes <= 32):
+            raise TorchSSSValueError(
+                f"SurfaceSimulator(): footprint_nodes must be an int in [1, 32]; got "
+                f"{footprint_nodes!r}"
+            )
+        self.near_field = near_field
+        self.near_radius_mm = float(R)
+        self.footprint_nodes = footprint_nodes
         self.grid = grid
         self.field = field
         self.atlas = atlas
@@ -66,7 +106,9 @@ class SurfaceSimulator:
         self.areas = np.asarray(atlas.area_mm2, np.float64).reshape(-1)[self.valid]
         self.sigma_a, self.sigma_s_prime = field(grid.centers)
         self.texel_sigma_a, self.texel_sigma_s_prime = field(self.positions)
+        self.readout_radius_mm = 1.5 * h if readout_radius_mm is None else float(readout_radius_mm)
         self.readout = grid.surface_readout(self.positions, self.normals, readout_radius_mm)
+        self.footprint_axes = _texel_axes(atlas, self.valid, fid)
         self._solvers: dict[int, DiffusionSolver] = {}
         self._sources: dict[int, sp.csc_matrix] = {}
         self._readout_ops: dict[int, sp.csr_matrix] = {}
@@ -139,12 +181,173 @@ class SurfaceSimulator:
         c = self._check_channel("SurfaceSimulator.impulse_responses", c)
         t = self.texel_index(hit_texel)
         f = np.broadcast_to(np.asarray(flux, dtype=np.float64), t.shape)
-        q = self.sources(c)[:, t] @ sp.diags(f)
-        phi = self.solver(c).solve(q)
-        return self._scatter(self.readout_operator(c) @ phi)
+        if self.near_field == "voxel":
+            q = self.sources(c)[:, t] @ sp.diags(f)
+            phi = self.solver(c).solve(q)
+            return self._scatter(self.readout_operator(c) @ phi)
+        out = np.zeros((t.size, self.valid.size))
+        parts = [self._near_split(c, int(k)) for k in t]
+        rhs = np.zeros((self.grid.num_voxels, t.size))
+        for j, p in enumerate(parts):
+            rhs[:, j] = p["rhs"]
+        psi = self.solver(c).solve(rhs)
+        fv = self.grid.faces["voxel"]
+        w_face = self.solver(c).face_g / self.grid.pitch**2
+        for j, p in enumerate(parts):
+            # face exitance of the whole field: g (psi + w phi_0) / h^2 (plain voxels), the
+            # analytic -D dphi_0/dn + g (psi + beta) / h^2 on the faces of the analytic cells
+            m_full = w_face * (psi[fv, j] + p["phi0_face_cell"])
+            m_psi = m_full.copy()
+            nf = p["near_faces"]
+            m_psi[nf] = w_face[nf] * (psi[fv[nf], j] + p["beta"])
+            m_full[nf] = m_psi[nf] + p["j0_face"]
+            vals = self.readout @ m_full
+            ta = p["texels"]
+            vals[ta] = self.readout[ta] @ m_psi + p["j0_texel"]
+            out[j] = vals * f[j]
+        return self._scatter(out.T)
+
+    # -- the analytic near field (see the module docstring) ----------------------------------
+    def _near_split(self, c: int, t: int) -> dict:
+        """The split ``phi = w phi_0 + psi`` for a unit impulse at valid texel ``t``: the
+        remainder's right-hand side and ``phi_0``'s exact exitance on faces and texels."""
+        from torchsss.physics.robin import robin_halfspace_fluence
+
+        g, h = self.grid, self.grid.pitch
+        sol = self.solver(c)
+        x_h, n_h = self.positions[t], self.normals[t]
+        sa0, ss0 = float(self.texel_sigma_a[c, t]), float(self.texel_sigma_s_prime[c, t])
+        D0 = 1.0 / (3.0 * (sa0 + ss0))
+        z0 = 1.0 / (sa0 + ss0)
+        A = sol.A
+
+        def local(x):
+            """(rho, z, lateral unit vector) of points x in the hit's tangent frame."""
+            d = np.asarray(x, np.float64) - x_h
+            z = -(d @ n_h)
+            lat = d + z[..., None] * n_h
+            rho = np.linalg.norm(lat, axis=-1)
+            e = lat / np.maximum(rho, 1e-300)[..., None]
+            return rho, z, e
+
+        def field(x):
+            rho, z, e = local(x)
+            # a point at the source itself reads the field half a voxel away (finite-volume
+            # cells carry averages; only cells whose medium differs from the hit's use it)
+            rho = np.where(np.hypot(rho, z - z0) < 0.5 * h, 0.5 * h, rho)
+            phi, dr, dz = robin_halfspace_fluence(rho, np.maximum(z, 0.0), sa0, ss0, A, z0=z0,
+                                                  nodes=8)
+            grad = dr[..., None] * e - dz[..., None] * n_h  # grad z = -n_h
+            return phi, grad
+
+        # window: voxels within R of the hit, below its tangent plane, under surface that faces
+        # within ~25 degrees of the hit's normal (where the half-space is a good first term: on
+        # a small or strongly curved object, or past an edge, the voxels carry the rest)
+        cen = g.centers
+        near = g.voxels_within(x_h, self.near_radius_mm)
+        near = near[local(cen[near])[1] > 0.0]
+        _, k = self._texel_tree.query(cen[near])
+        near = near[self.normals[k] @ n_h > _NEAR_COS]
+        w = np.zeros(g.num_voxels, bool)
+        w[near] = True
+        phi0 = np.zeros(g.num_voxels)
+        phi0[near] = field(cen[near])[0]
+        # discrete residual -K (w phi_0) everywhere (exact algebra for the plain voxel rows) ...
+        rhs = -(sol.K @ phi0)
+        # ... replaced by the analytic one in the cells whose six neighbours are all in the window
+        idx = g.index
+        ijk = g.ijk[near]
+        inner = np.ones(near.size, bool)
+        for axis, sign in ((0, -1), (0, 1), (1, -1), (1, 1), (2, -1), (2, 1)):
+            nb = ijk.copy()
+            nb[:, axis] += sign
+            j = idx[nb[:, 0], nb[:, 1], nb[:, 2]]
+            inner &= (j < 0) | w[np.maximum(j, 0)]
+        cells = near[inner]
+        Dv, sav = sol.D, sol.sigma_a
+        res = -(sav[cells] - sa0) * phi0[cells] * h**3
+        ijk = g.ijk[cells]
+        for axis, sign in ((0, -1), (0, 1), (1, -1), (1, 1), (2, -1), (2, 1)):
+            nb = ijk.copy()
+            nb[:, axis] += sign
+            j = idx[nb[:, 0], nb[:, 1], nb[:, 2]]
+            ok = j >= 0
+            i_, j_ = cells[ok], j[ok]
+            Dij = 2 * Dv[i_] * Dv[j_] / (Dv[i_] + Dv[j_])
+            res[ok] += (Dij - D0) * (phi0[j_] - phi0[i_]) * h
+        # boundary faces of the analytic cells: (D - D0) dphi_0/dn h^2 - g beta
+        fvox = g.faces["voxel"]
+        is_cell = np.zeros(g.num_voxels, bool)
+        is_cell[cells] = True
+        nf = np.flatnonzero(is_cell[fvox])
+        fx = self._face_points(nf)
+        p_f, grad_f = field(fx)
+        dn = np.einsum("ij,ij->i", grad_f, g.faces["normal"][nf])
+        Df = Dv[fvox[nf]]
+        beta = p_f + 2.0 * A * Df * dn
+        contrib = (Df - D0) * dn * h * h - sol.face_g[nf] * beta
+        res_full = np.zeros(g.num_voxels)
+        res_full[cells] = res
+        np.add.at(res_full, fvox[nf], contrib)
+        rhs[cells] = res_full[cells]
+        # texels read analytically: every face their readout touches is an analytic cell's
+        dist = np.linalg.norm(self.positions - x_h, axis=1)
+        cand = np.flatnonzero(dist < self.near_radius_mm)
+        if cand.size:
+            rows = self.readout[cand]
+            face_ok = np.zeros(len(fvox), bool)
+            face_ok[nf] = True
+            bad = (abs(rows) @ (~face_ok).astype(np.float64)) > 0
+            cand = cand[~bad]
+        # footprint means: footprint_nodes^2 Gauss points where the profile is peaked (within
+        # 2 mm plus a texel), 3 x 3 beyond (smooth there: < 1e-4 of the mean)
+        j0_texel = np.zeros(cand.size)
+        step = np.linalg.norm(self.footprint_axes[cand], axis=2).max(axis=1)
+        close = dist[cand] < 2.0 + 2.0 * step
+        for sel, n in ((close, self.footprint_nodes), (~close, min(3, self.footprint_nodes))):
+            j0_texel[sel] = self._footprint_exitance(cand[sel], field, c, n)
+        return {"rhs": rhs, "near_faces": nf, "beta": beta, "j0_face": -Df * dn,
+                "phi0_face_cell": phi0[fvox], "texels": cand, "j0_texel": j0_texel}
+
+    def _face_points(self, faces: np.ndarray) -> np.ndarray:
+        """Boundary-face centres moved onto the true surface (the tangent plane of the nearest
+        valid texel), where the boundary condition holds."""
+        fc = self.grid.faces["center"][faces]
+        _, k = self._texel_tree.query(fc)
+        x, n = self.positions[k], self.normals[k]
+        return fc - np.einsum("ij,ij->i", fc - x, n)[:, None] * n
+
+    @functools.cached_property
+    def _texel_tree(self):
+        from scipy.spatial import cKDTree
+
+        return cKDTree(self.positions)
+
+    def _footprint_exitance(self, texels: np.ndarray, field, c: int, n: int) -> np.ndarray:
+        """Mean of ``-D dphi_0/dn`` over each texel's footprint (a parallelogram), ``n x n``
+        Gauss-Legendre points."""
+        if texels.size == 0:
+            return np.zeros(0)
+        a, wa = np.polynomial.legendre.leggauss(n)
+        a, wa = 0.5 * a, 0.5 * wa
+        aa, bb = np.meshgrid(a, a, indexing="ij")
+        ww = (wa[:, None] * wa[None, :]).ravel()
+        ax = self.footprint_axes[texels]  # (k, 2, 3): mm per texel along columns, rows
+        pts = (self.positions[texels, None, :] + aa.ravel()[None, :, None] * ax[:, None, 0]
+               + bb.ravel()[None, :, None] * ax[:, None, 1])
+        _, grad = field(pts)
+        D = 1.0 / (3.0 * (self.texel_sigma_a[c, texels] + self.texel_sigma_s_prime[c, texels]))
+        jn = -D[:, None] * np.einsum("kpj,kj->kp", grad, self.normals[texels])
+        return jn @ ww
 
     def response(self, E):
         """The ground-truth response to a flux-entering texture.
+
+        With the analytic near field, a channel lit at no more than ``ANALYTIC_MAX_SOURCES``
+        texels is the sum of their impulse responses (the same operator as
+        :meth:`impulse_responses`); a broader illumination is one voxel solve of the whole
+        pattern (a smooth source is resolved by the voxels; the per-texel split would cost one
+        analytic field per lit texel).
 
         Args:
             E: ``(B, C, H, W)`` or ``(C, H, W)`` flux entering per texel [W] (after the entry
@@ -171,6 +374,14 @@ class SurfaceSimulator:
         out = np.zeros_like(a4)
         flat = a4.reshape(B, self.num_channels, -1)[:, :, self.valid]  # (B, C, T)
         for c in range(self.num_channels):
+            lit = np.flatnonzero(np.any(flat[:, c, :] != 0, axis=0))
+            if self.near_field == "analytic" and lit.size <= ANALYTIC_MAX_SOURCES:
+                # few lit texels: the sum of their (analytic near-field) impulse responses
+                if lit.size:
+                    rc = np.stack([self.valid[lit] // self.W, self.valid[lit] % self.W], 1)
+                    R = self.impulse_responses(c, rc, np.ones(lit.size)).reshape(lit.size, -1)
+                    out[:, c] = (flat[:, c, lit] @ R).reshape(B, self.H, self.W)
+                continue
             q = self.sources(c) @ flat[:, c, :].T  # (N, B)
             phi = self.solver(c).solve(q)
             out[:, c] = self._scatter(self.readout_operator(c) @ phi)
@@ -182,4 +393,26 @@ class SurfaceSimulator:
         return out.astype(in_dtype if np.issubdtype(in_dtype, np.floating) else np.float64)
 
 
-__all__ = ["SurfaceSimulator"]
+def _texel_axes(atlas, valid: np.ndarray, fid: np.ndarray) -> np.ndarray:
+    """``(T, 2, 3)``: the 3-D step [mm] of one texel along the columns and along the rows, from
+    each valid texel's triangle (the inverse of its texture-space Jacobian)."""
+    H, W = int(atlas.mask.shape[0]), int(atlas.mask.shape[1])
+    faces = np.asarray(atlas.faces)[fid]
+    P = np.asarray(atlas.vertices, np.float64)[faces]  # (T, 3, 3)
+    uv = np.asarray(atlas.uv, np.float64)[faces]
+    q = np.stack([uv[..., 0] * W, (1.0 - uv[..., 1]) * H], axis=-1)  # (col, row) in texels
+    E3 = np.stack([P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]], axis=-1)  # (T, 3, 2)
+    E2 = np.stack([q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]], axis=-1)  # (T, 2, 2)
+    det = E2[:, 0, 0] * E2[:, 1, 1] - E2[:, 0, 1] * E2[:, 1, 0]
+    ok = np.abs(det) > 1e-12
+    inv = np.zeros_like(E2)
+    inv[ok] = np.linalg.inv(E2[ok])
+    J = E3 @ inv  # (T, 3, 2): dP/d(col, row)
+    return np.transpose(J, (0, 2, 1))
+
+
+NEAR_FIELDS = ("analytic", "voxel")
+ANALYTIC_MAX_SOURCES = 256  # response(): up to this many lit texels per channel, exact sum
+_NEAR_COS = 0.9  # the analytic window's surface faces within acos(0.9) = 25.8 deg of the hit's
+
+__all__ = ["SurfaceSimulator", "NEAR_FIELDS"]
