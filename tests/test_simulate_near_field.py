@@ -34,7 +34,8 @@ class TestHalfspaceFluence:
             return np.exp(-tr * R) / (4.0 * np.pi * D * R)
 
         for rho, z in [(0.0, 0.0), (0.2, 0.1), (1.0, 0.5), (3.0, 2.0), (0.01, 0.0), (8.0, 0.3)]:
-            line = quad(lambda u: np.exp(-u) * G(np.hypot(rho, z + z0 + ell * u)), 0, 80,
+            line = quad(lambda u, rho=rho, z=z: np.exp(-u) * G(np.hypot(rho, z + z0 + ell * u)),
+                        0, 80,
                         limit=400, epsrel=1e-13)[0]
             ref = G(np.hypot(rho, z - z0)) + G(np.hypot(rho, z + z0)) - 2.0 * line
             got = float(robin_halfspace_fluence(rho, z, SA, SS, A)[0])

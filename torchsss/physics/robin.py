@@ -120,7 +120,8 @@ def robin_halfspace_fluence(rho, z, sigma_a: float, sigma_s_prime: float, A: flo
     image at ``-z0`` with the same sign, and a negative line of images beyond the mirror with
     density ``(2 / l) e^{-s / l}``::
 
-        phi(rho, z) = G(R_-) + G(R_+) - 2 int_0^inf e^{-u} G(R_u) du,    G(R) = e^{-sigma_tr R} / (4 pi D R)   (3)
+        phi(rho, z) = G(R_-) + G(R_+) - 2 int_0^inf e^{-u} G(R_u) du                      (3)
+        G(R) = e^{-sigma_tr R} / (4 pi D R)
 
     ``R_-^2 = rho^2 + (z - z0)^2``, ``R_+^2 = rho^2 + (z + z0)^2``, ``R_u^2 = rho^2 + (z + z0 +
     l u)^2``. The line integral is taken by Gauss-Laguerre quadrature on a logarithmic split

@@ -145,8 +145,8 @@ def simulate_dataset(out_dir, *, object: str = "sphere", material: str = "marble
 
     Args:
         out_dir: the dataset folder (created; an unfinished one with the same arguments resumes).
-        object: a built-in mesh name (``sphere``, ``rounded_box``, ``torus``, ``thin_slab``, ``plate``) or a
-            closed mesh file (mm, times ``mesh_scale``).
+        object: a built-in mesh name (``sphere``, ``rounded_box``, ``torus``, ``thin_slab``,
+            ``plate``) or a closed mesh file (mm, times ``mesh_scale``).
         material: a field preset (:func:`torchsss.simulate.fields.preset_names`).
         impulses: laser hits per wavelength (blue noise over the visible texels).
         seed: seeds the material field, the hits and the camera noise.

@@ -263,7 +263,20 @@ class SurfaceSimulator:
             nb[:, axis] += sign
             j = idx[nb[:, 0], nb[:, 1], nb[:, 2]]
             inner &= (j < 0) | w[np.maximum(j, 0)]
-        cells = near[inner]
+        # ... and whose boundary faces face like the hit (past an edge the voxels take over)
+        fvox = g.faces["voxel"]
+        off = np.zeros(g.num_voxels, bool)
+        off[fvox[g.faces["normal"] @ n_h <= _NEAR_COS]] = True
+        cells = near[inner & ~off[near]]
+        # the source must sit among analytic cells (within 2 voxels), or the split would count
+        # it twice or not at all: else (a hit at an edge) this impulse is a plain voxel solve
+        x_s = x_h - n_h * z0
+        around = g.voxels_within(x_s, 2.0 * h)
+        if around.size == 0 or not np.isin(around, cells).all():
+            return {"rhs": self.sources(c)[:, t].toarray()[:, 0], "near_faces": np.zeros(0, int),
+                    "beta": np.zeros(0), "j0_face": np.zeros(0),
+                    "phi0_face_cell": np.zeros(len(g.faces["voxel"])),
+                    "texels": np.zeros(0, int), "j0_texel": np.zeros(0), "analytic": False}
         Dv, sav = sol.D, sol.sigma_a
         res = -(sav[cells] - sa0) * phi0[cells] * h**3
         ijk = g.ijk[cells]
@@ -276,7 +289,6 @@ class SurfaceSimulator:
             Dij = 2 * Dv[i_] * Dv[j_] / (Dv[i_] + Dv[j_])
             res[ok] += (Dij - D0) * (phi0[j_] - phi0[i_]) * h
         # boundary faces of the analytic cells: (D - D0) dphi_0/dn h^2 - g beta
-        fvox = g.faces["voxel"]
         is_cell = np.zeros(g.num_voxels, bool)
         is_cell[cells] = True
         nf = np.flatnonzero(is_cell[fvox])
@@ -307,7 +319,8 @@ class SurfaceSimulator:
         for sel, n in ((close, self.footprint_nodes), (~close, min(3, self.footprint_nodes))):
             j0_texel[sel] = self._footprint_exitance(cand[sel], field, c, n)
         return {"rhs": rhs, "near_faces": nf, "beta": beta, "j0_face": -Df * dn,
-                "phi0_face_cell": phi0[fvox], "texels": cand, "j0_texel": j0_texel}
+                "phi0_face_cell": phi0[fvox], "texels": cand, "j0_texel": j0_texel,
+                "analytic": True}
 
     def _face_points(self, faces: np.ndarray) -> np.ndarray:
         """Boundary-face centres moved onto the true surface (the tangent plane of the nearest
