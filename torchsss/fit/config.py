@@ -30,7 +30,21 @@ __all__ = [
     "FitConfigError",
     "load_config",
     "merge_config",
+    "auto_kernel_size",
+    "LOCAL_RADIUS_MM",
 ]
+
+
+LOCAL_RADIUS_MM = 3.0  # the automatic local kernel reaches this far from the hit
+MAX_AUTO_KERNEL = 15
+
+
+def auto_kernel_size(pitch_mm: float) -> int:
+    """The automatic ``model.kernel_size`` for texels of ``pitch_mm`` [mm]: the smallest odd
+    ``k >= 7`` whose half-width ``(k // 2) * pitch_mm`` reaches ``LOCAL_RADIUS_MM``, capped at
+    ``MAX_AUTO_KERNEL``."""
+    half = math.ceil(LOCAL_RADIUS_MM / pitch_mm - 1e-9)
+    return int(min(max(2 * half + 1, 7), MAX_AUTO_KERNEL))
 
 
 class FitConfigError(TorchSSSValueError):
@@ -43,7 +57,11 @@ class ModelConfig:
 
     ``material`` names the ``physics.materials`` preset of the initial (and homogeneous) maps;
     ``sigma_a``/``sigma_s_prime``/``eta`` override it (empty / 0 = the preset's).
-    ``split_radius_mm = 0`` is ``(kernel_size // 2)`` texel pitches; ``far_radius_mm = 0`` keeps
+    ``kernel_size = 0`` (default) sizes the local kernels to reach ``LOCAL_RADIUS_MM`` (3 mm)
+    from the hit: the smallest odd ``k >= 7`` with ``(k // 2)`` texel pitches >= 3 mm, at most 15
+    (7 at 1 texel/mm, 13 at 2): the global term's vertex-level interpolation cannot follow the
+    steep profile within a few mm of the source (on a flat marble plate at 0.5 mm texels it is
+    2x low at 1.5-2 mm with ``k = 7``). ``split_radius_mm = 0`` is ``(k // 2)`` texel pitches; ``far_radius_mm = 0`` keeps
     every vertex pair beyond the split. ``residuals = false`` gives the physical model (maps and
     eta only); the per-part switches refine that. ``profile`` is the prior's radial profile:
     ``robin`` (the exact half-space diffusion solution; default), ``dipole``, ``better-dipole``.
@@ -53,7 +71,7 @@ class ModelConfig:
     sigma_a: list = field(default_factory=list)
     sigma_s_prime: list = field(default_factory=list)
     eta: float = 0.0
-    kernel_size: int = 7
+    kernel_size: int = 0
     split_radius_mm: float = 0.0
     far_radius_mm: float = 0.0
     max_pairs: int = 20_000_000
@@ -187,8 +205,8 @@ def _validate(cfg: FitConfig, source: str) -> None:
         if getattr(cfg, k) < 0:
             bad(k, "be >= 0 (0 = never)", getattr(cfg, k))
     m, o = cfg.model, cfg.optim
-    if m.kernel_size < 1 or m.kernel_size % 2 == 0:
-        bad("model.kernel_size", "be an odd int >= 1", m.kernel_size)
+    if m.kernel_size != 0 and (m.kernel_size < 1 or m.kernel_size % 2 == 0):
+        bad("model.kernel_size", "be an odd int >= 1 (or 0 = automatic)", m.kernel_size)
     for k in ("split_radius_mm", "far_radius_mm", "eta"):
         if getattr(m, k) < 0:
             bad(f"model.{k}", "be >= 0 (0 = automatic)", getattr(m, k))

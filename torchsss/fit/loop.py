@@ -219,9 +219,16 @@ def build_model(atlas, config: FitConfig, channels: int) -> tuple[HierarchicalTr
     """The model of ``config.model`` on ``atlas`` and the plain ``build`` dict describing it."""
     m = config.model
     sa, ssp, eta = _initial_coefficients(m, channels)
+    kernel_size = m.kernel_size
+    if kernel_size == 0:
+        from torchsss.fit.config import auto_kernel_size
+        from torchsss.model import texel_geometry_from_atlas
+
+        pitch = float(texel_geometry_from_atlas(atlas)["area"].sqrt().median())
+        kernel_size = auto_kernel_size(pitch)
     model = build_transfer(
         atlas, sa, ssp, eta,
-        kernel_size=m.kernel_size,
+        kernel_size=kernel_size,
         split_radius_mm=m.split_radius_mm or None,
         far_radius_mm=m.far_radius_mm or None,
         homogeneous=m.homogeneous,
