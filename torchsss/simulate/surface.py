@@ -24,9 +24,12 @@ itself (``psi = phi - w phi_0`` with the window ``w`` = 0), so the split is exac
 the smooth part is discretized. A texel within the window reads ``phi_0``'s exitance
 ``-D dphi_0/dn`` as an exact average over its footprint (Gauss-Legendre on the texel's
 parallelogram in its triangle's plane, what a camera pixel integrates) plus the remainder's
-exitance read from the faces. On a flat face the split is exact (``beta`` vanishes where the
-medium is locally uniform); on a curved surface ``beta`` carries the difference from the tangent
-plane. :meth:`SurfaceSimulator.response` (broad illumination) stays a plain voxel solve.
+exitance read from the faces. The split needs a voxel face plane under the hit (a flat face
+aligned with the grid: the ``plate``, the box's faces), where ``beta`` vanishes wherever the medium
+is locally uniform; a hit at an edge or on a staircased curved surface (the sphere) falls back to
+the plain voxel solve (the peak texel 10-80 % off at 0.5 mm; measured in
+tests/test_simulate_near_field.py). :meth:`SurfaceSimulator.response` of a broad illumination
+is a plain voxel solve too.
 
 :meth:`SurfaceSimulator.response` applies this linear operator to any ``(B, C, H, W)`` texture (the
 relighting ground truth); :meth:`SurfaceSimulator.impulse_responses` is the single-texel case the
@@ -204,7 +207,15 @@ class SurfaceSimulator:
             vals = self.readout @ m_full
             ta = p["texels"]
             vals[ta] = self.readout[ta] @ m_psi + p["j0_texel"]
-            out[j] = vals * f[j]
+            # the remainder's discretization error can dip a far texel just below 0 (<< 1 % of
+            # the peak on a staircased curved surface): clip it; a larger dip is a bug, not noise
+            lo = float(vals.min())
+            if lo < -NEGATIVE_TOLERANCE * max(float(vals.max()), 1e-300):
+                raise RuntimeError(
+                    f"SurfaceSimulator.impulse_responses(): the analytic near field gave "
+                    f"{lo:.3g} at a texel for the impulse at valid texel {int(t[j])} (peak "
+                    f"{float(vals.max()):.3g}); pass near_field='voxel' and report this")
+            out[j] = np.maximum(vals, 0.0) * f[j]
         return self._scatter(out.T)
 
     # -- the analytic near field (see the module docstring) ----------------------------------
@@ -263,7 +274,10 @@ class SurfaceSimulator:
             nb[:, axis] += sign
             j = idx[nb[:, 0], nb[:, 1], nb[:, 2]]
             inner &= (j < 0) | w[np.maximum(j, 0)]
-        # ... and whose boundary faces face like the hit (past an edge the voxels take over)
+        # ... and whose boundary faces face like the hit: the analytic split needs a voxel face
+        # plane under the hit (a flat face aligned with the grid); past an edge, or on a
+        # staircased curved surface (no voxel face within 25 deg of its normal), the impulse
+        # falls back to the plain voxel solve below
         fvox = g.faces["voxel"]
         off = np.zeros(g.num_voxels, bool)
         off[fvox[g.faces["normal"] @ n_h <= _NEAR_COS]] = True
@@ -425,6 +439,7 @@ def _texel_axes(atlas, valid: np.ndarray, fid: np.ndarray) -> np.ndarray:
 
 
 NEAR_FIELDS = ("analytic", "voxel")
+NEGATIVE_TOLERANCE = 0.01  # impulse_responses(): clip dips below 0 up to this fraction of the peak
 ANALYTIC_MAX_SOURCES = 256  # response(): up to this many lit texels per channel, exact sum
 _NEAR_COS = 0.9  # the analytic window's surface faces within acos(0.9) = 25.8 deg of the hit's
 
