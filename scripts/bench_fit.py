@@ -37,11 +37,33 @@ FULL = {}
 # The baselines: no learned corrections; the homogeneous one has one value per channel.
 PRIOR = {"model": {"residuals": False}}
 HOMOGENEOUS = {"model": {"residuals": False, "homogeneous": True}}
+INTERIOR_MM = 3.0  # "interior" hits: at least this far from an edge of their face
 
 
-def _summary(name, model, res_eval, seconds, build_s, steps, n_train, n_hold):
+def edge_distance_mm(model, atlas, texels):
+    """Distance [mm] from each hit texel to the nearest valid texel whose normal turns more than
+    25 degrees from the hit's (an edge of a plate; inf on a smooth sphere): a half-space profile
+    describes a hit only well inside its face."""
+    import numpy as np
+    import torch
+
+    pos = model.local.position.detach().double().cpu()
+    nrm = torch.as_tensor(np.asarray(atlas.normal).reshape(-1, 3))[model.valid_index.cpu()]
+    nrm = nrm.double()
+    out = []
+    for t in texels:
+        other = (nrm @ nrm[t]) < 0.9
+        out.append(float(torch.cdist(pos[t][None], pos[other]).min()) if bool(other.any())
+                   else float("inf"))
+    return out
+
+
+def _summary(name, model, res_eval, seconds, build_s, steps, n_train, n_hold, interior=None):
     def mean(v):
         return sum(v) / len(v) if v else None
+
+    def mean_interior(v):
+        return mean([x for x, k in zip(v, interior, strict=True) if k]) if v and interior else None
 
     ho_obs, ho_truth = res_eval["rel_l2_observed"], res_eval["rel_l2_truth"]
     return {
@@ -55,6 +77,10 @@ def _summary(name, model, res_eval, seconds, build_s, steps, n_train, n_hold):
         "holdout_rel_l2_observed": mean(ho_obs),
         "holdout_rel_l2_observed_max": max(ho_obs),
         "holdout_rel_l2_observed_far": mean(res_eval["rel_l2_observed_far"]),
+        # the same over the held-out hits >= INTERIOR_MM inside their face (edges excluded)
+        "holdout_rel_l2_truth_interior": mean_interior(res_eval["rel_l2_truth"]),
+        "holdout_rel_l2_truth_far_interior": mean_interior(res_eval["rel_l2_truth_far"]),
+        "n_holdout_interior": sum(interior) if interior else 0,
         "fit_seconds": seconds,
         "build_seconds": build_s,
         "steps": steps,
@@ -79,6 +105,8 @@ def run_one(name, ds, cfg, progress):
     data = load_impulses(ds, model.valid_index)
     train, hold = make_split(data, cfg.holdout_fraction, cfg.seed)
     truth = truth_maps(ds)
+    interior = [d >= INTERIOR_MM for d in edge_distance_mm(model, ds.atlas,
+                                                           data.texel[hold].tolist())]
     if name == "oracle":
         # the physical prior with the TRUE maps and eta, not fitted: what the profile allows
         with torch.no_grad():
@@ -86,10 +114,10 @@ def run_one(name, ds, cfg, progress):
             model.prior.log_sigma_s_prime.copy_(truth["sigma_s_prime"].log())
             model.prior.log_eta_minus_1.fill_(float(torch.log(torch.tensor(truth["eta"] - 1.0))))
         return _summary(name, model, evaluate(model, data, hold), 0.0, build_s, 0, len(train),
-                        len(hold)), None, data
+                        len(hold), interior), None, data
     res = fit(model, data, cfg, train=train, holdout=hold, build=build, progress=progress)
     out = _summary(name, model, evaluate(model, data, hold), res.seconds, build_s, res.steps,
-                   len(train), len(hold))
+                   len(train), len(hold), interior)
     if truth is not None and not model.prior.homogeneous:
         vis = data.mask.any(0)
         out["maps_observed_texels"] = map_correlations(model, truth, vis)
@@ -166,14 +194,23 @@ def main(argv=None) -> int:
         return 0
     print(f"data {root}: {len(ds)} impulses, texture {ds.texture_size[0]}x{ds.texture_size[1]}")
     label = f"held-out rel L2 ({ref})"
-    print(f"{'model':12s} {label:>27s} {'max':>7s} {'>= 2 mm':>8s} {'vs observed':>12s} "
-          f"{'eta':>6s} {'fit s':>7s}")
+    print(f"{'model':12s} {label:>27s} {'max':>7s} {'>= 2 mm':>8s} {'interior':>9s} "
+          f"{'int. >=2mm':>10s} {'vs observed':>12s} {'eta':>6s} {'fit s':>7s}")
+
+    def fmt(v, w):
+        return f"{v:{w}.4f}" if v is not None else f"{'-':>{w}s}"
+
     for name, r in results.items():
-        far = r[key + "_far"]
-        far_s = f"{far:8.4f}" if far is not None else f"{'-':>8s}"
-        print(f"{name:12s} {r[key]:27.4f} {r[key + '_max']:7.3f} {far_s} "
+        print(f"{name:12s} {r[key]:27.4f} {r[key + '_max']:7.3f} {fmt(r[key + '_far'], 8)} "
+              f"{fmt(r['holdout_rel_l2_truth_interior'], 9)} "
+              f"{fmt(r['holdout_rel_l2_truth_far_interior'], 10)} "
               f"{r['holdout_rel_l2_observed']:12.4f} {r['eta']:6.3f} "
               f"{r['fit_seconds'] + r['build_seconds']:7.1f}")
+    if results:
+        n_int = next(iter(results.values()))["n_holdout_interior"]
+        n_all = next(iter(results.values()))["n_holdout"]
+        print(f"interior: the {n_int} of {n_all} held-out hits >= {INTERIOR_MM:g} mm from an edge "
+              "of their face")
     for name, r in results.items():
         m = r.get("maps_observed_texels")
         if m:

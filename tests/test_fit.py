@@ -118,6 +118,30 @@ class TestLoss:
         ref = torch.tensor([[3.0, 4.0]])
         assert float(F.relative_l2(ref * 1.1, ref)[0]) == pytest.approx(0.1)
 
+    def test_energy_loss_is_the_squared_metric(self):
+        """Noise-free, the energy loss is the held-out metric squared, per impulse, averaged;
+        masked texels count in neither sum; sigma enters the denominator only."""
+        from torchsss.fit.objective import data_loss, energy_loss
+
+        y = torch.tensor([[3.0, 4.0, 0.0, 9.0], [1.0, 0.0, 2.0, 0.0]], dtype=torch.float64)
+        p = torch.tensor([[3.3, 4.4, 1.0, 0.0], [1.0, 0.0, 1.0, 0.0]], dtype=torch.float64)
+        m = torch.tensor([[True, True, True, False], [True, True, True, True]])
+        s = torch.zeros_like(y)
+        want = ((0.09 + 0.16 + 1.0) / 25.0 + 1.0 / 5.0) / 2.0
+        assert float(energy_loss(p, y, s, m)) == pytest.approx(want, rel=1e-12)
+        s1 = torch.full_like(y, 1.0)
+        want1 = ((0.09 + 0.16 + 1.0) / 28.0 + 1.0 / 9.0) / 2.0
+        assert float(energy_loss(p, y, s1, m)) == pytest.approx(want1, rel=1e-12)
+        both = data_loss(p, y, s1, m, "both")
+        assert float(both) == pytest.approx(float(F.impulse_loss(p, y, s1, m)) + want1)
+        pp = p.clone().requires_grad_(True)
+        assert torch.autograd.gradcheck(lambda q: energy_loss(q, y, s1, m), (pp,))
+
+    def test_loss_form_config(self):
+        assert F.load_config(overrides={"loss": {"form": "energy"}}).loss.form == "energy"
+        with pytest.raises(F.FitConfigError, match=r"loss.form must be one of"):
+            F.load_config(overrides={"loss": {"form": "l1"}})
+
 
 class TestData:
     def _args(self):

@@ -35,6 +35,7 @@ __all__ = [
 ]
 
 
+LOSS_FORMS = ("asinh", "energy", "both")
 LOCAL_RADIUS_MM = 3.0  # the automatic local kernel reaches this far from the hit
 MAX_AUTO_KERNEL = 15
 
@@ -105,6 +106,7 @@ class LossConfig:
     """``model_error_floor``: the relative tolerance ``delta`` of the asinh loss (``[loss]``)."""
 
     model_error_floor: float = 0.02
+    form: str = "asinh"
 
 
 @dataclass
@@ -244,6 +246,8 @@ def _validate(cfg: FitConfig, source: str) -> None:
         bad("optim.lr_final_fraction", "lie in (0, 1]", o.lr_final_fraction)
     if o.warmup_steps < 0:
         bad("optim.warmup_steps", "be >= 0", o.warmup_steps)
+    if cfg.loss.form not in LOSS_FORMS:
+        bad("loss.form", f"be one of {list(LOSS_FORMS)}", cfg.loss.form)
     if not cfg.loss.model_error_floor > 0:
         bad("loss.model_error_floor", "be > 0", cfg.loss.model_error_floor)
     for f in dataclasses.fields(RegularizationConfig):

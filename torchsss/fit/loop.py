@@ -37,7 +37,7 @@ from torchsss.fit.checkpoint import (
 )
 from torchsss.fit.config import FitConfig, FitConfigError, ModelConfig, OptimConfig
 from torchsss.fit.evaluate import evaluate
-from torchsss.fit.objective import impulse_loss, neighbour_edges, regularization
+from torchsss.fit.objective import data_loss, neighbour_edges, regularization
 from torchsss.io.files import sha256_file, write_json
 from torchsss.model import HierarchicalTransfer, build_transfer
 
@@ -403,8 +403,8 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
         sig = data.sigma[sel].to(dev)
         msk = data.mask[sel].to(dev)
         pred = model.impulse_response(texel, channel)
-        dl = impulse_loss(pred, obs.to(pred.dtype), sig.to(pred.dtype), msk,
-                          cfg.loss.model_error_floor)
+        dl = data_loss(pred, obs.to(pred.dtype), sig.to(pred.dtype), msk, cfg.loss.form,
+                       cfg.loss.model_error_floor)
         reg, _ = regularization(model, cfg.regularization, edges, init_log)
         loss = dl + reg
         opt.zero_grad(set_to_none=True)

@@ -26,7 +26,7 @@ import torch
 from torchsss.fit.config import RegularizationConfig
 from torchsss.model import HierarchicalTransfer
 
-__all__ = ["impulse_loss", "neighbour_edges", "regularization"]
+__all__ = ["impulse_loss", "energy_loss", "data_loss", "neighbour_edges", "regularization"]
 
 
 def impulse_loss(pred, obs, sigma, mask, model_error_floor: float = 0.02) -> torch.Tensor:
@@ -42,6 +42,33 @@ def impulse_loss(pred, obs, sigma, mask, model_error_floor: float = 0.02) -> tor
     w = mask.to(pred.dtype) / (var + model_error_floor**2)
     per = (w * z * z).sum(1) / mask.sum(1).clamp(min=1).to(pred.dtype)
     return per.mean()
+
+
+def energy_loss(pred, obs, sigma, mask) -> torch.Tensor:
+    """Mean over impulses of the squared relative L2 error over observed texels, noise-aware:
+
+        L_i = sum_m (p_m - y_m)^2 / sum_m (y_m^2 + sigma_m^2)
+
+    the held-out metric's own weighting (texels count by their share of the impulse's energy,
+    so the 1-2 mm around the hit that carry most of it decide, and a far texel the profile cannot
+    follow -- an edge, the far side of a thin plate -- cannot pull the maps). All ``(n, N)``.
+    """
+    m = mask.to(pred.dtype)
+    num = (m * (pred - obs) ** 2).sum(1)
+    den = (m * (obs * obs + sigma * sigma)).sum(1).clamp(min=torch.finfo(pred.dtype).tiny)
+    return (num / den).mean()
+
+
+def data_loss(pred, obs, sigma, mask, form: str = "asinh",
+              model_error_floor: float = 0.02) -> torch.Tensor:
+    """The data term of ``loss.form``: ``asinh`` (:func:`impulse_loss`), ``energy``
+    (:func:`energy_loss`) or ``both`` (their sum)."""
+    if form == "asinh":
+        return impulse_loss(pred, obs, sigma, mask, model_error_floor)
+    if form == "energy":
+        return energy_loss(pred, obs, sigma, mask)
+    return impulse_loss(pred, obs, sigma, mask, model_error_floor) + energy_loss(
+        pred, obs, sigma, mask)
 
 
 def neighbour_edges(model: HierarchicalTransfer) -> torch.Tensor:
