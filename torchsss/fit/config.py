@@ -64,8 +64,9 @@ class ModelConfig:
     steep profile within a few mm of the source (on a flat marble plate at 0.5 mm texels it is
     2x low at 1.5-2 mm with ``k = 7``). ``split_radius_mm = 0`` is ``(k // 2)`` texel pitches;
     ``far_radius_mm = 0`` keeps every vertex pair beyond the split. ``residuals = false`` gives
-    the physical model (maps and eta only); the per-part switches refine that. ``profile`` is the prior's radial profile:
-    ``robin`` (the exact half-space diffusion solution; default), ``dipole``, ``better-dipole``.
+    the physical model (maps and eta only); the per-part switches refine that. ``profile`` is
+    the prior's radial profile: ``robin`` (the exact half-space diffusion solution; default),
+    ``dipole``, ``better-dipole``.
     """
 
     material: str = "marble"
