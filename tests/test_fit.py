@@ -132,8 +132,9 @@ class TestLoss:
         s1 = torch.full_like(y, 1.0)
         want1 = ((0.09 + 0.16 + 1.0) / 28.0 + 1.0 / 9.0) / 2.0
         assert float(energy_loss(p, y, s1, m)) == pytest.approx(want1, rel=1e-12)
-        both = data_loss(p, y, s1, m, "both")
-        assert float(both) == pytest.approx(float(F.impulse_loss(p, y, s1, m)) + want1)
+        both = data_loss(p, y, s1, m, "both", 0.1)
+        assert float(both) == pytest.approx(float(F.impulse_loss(p, y, s1, m, 0.1)) + want1)
+        assert float(data_loss(p, y, s1, m, "energy", 0.1)) == pytest.approx(want1)
         pp = p.clone().requires_grad_(True)
         assert torch.autograd.gradcheck(lambda q: energy_loss(q, y, s1, m), (pp,))
 
@@ -184,6 +185,10 @@ class TestFit:
             optim={"steps": 150, "batch_size": 8, "lr": 0.05, "warmup_steps": 10},
             eval_every=50, checkpoint_every=0,
             regularization={"maps_smoothness": 2.0},
+            # every texel counts (the asinh form): on its own data the model must recover its
+            # maps; the default energy form weighs the few texels by the hit, against which
+            # maps_smoothness = 2 is strong (0.050 after 150 or 300 steps)
+            loss={"form": "asinh"},
         )
         truth, _ = truth_model(cfg)
         N = truth.n_texels

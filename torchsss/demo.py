@@ -51,7 +51,7 @@ class DemoSettings:
     voxel_mm: float = 1.0
     texels_per_mm: float = 1.0
     steps: int = 40
-    baseline_steps: int = 25
+    baseline_steps: int = 40  # the homogeneous baseline gets the full fit's steps (converged)
     kernel_size: int = 5
     batch_size: int = 8
     eval_every: int = 20
@@ -62,7 +62,7 @@ class DemoSettings:
 
 QUICK = DemoSettings()
 FULL = DemoSettings(n_faces=2000, impulses=32, voxel_mm=0.75, texels_per_mm=1.5, steps=300,
-                    baseline_steps=100, kernel_size=7, batch_size=12, eval_every=50,
+                    baseline_steps=300, kernel_size=7, batch_size=12, eval_every=50,
                     image_px=320, gif_frames=16)
 
 

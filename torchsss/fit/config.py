@@ -104,10 +104,20 @@ class OptimConfig:
 
 @dataclass
 class LossConfig:
-    """``model_error_floor``: the relative tolerance ``delta`` of the asinh loss (``[loss]``)."""
+    """The data term (``[loss]``).
+
+    ``form``: ``energy`` (default; the squared relative L2 error per impulse, noise-aware: texels
+    count by their share of the impulse's energy, as in the held-out metric), ``asinh`` (every
+    observed texel counts alike in log ratio with tolerance ``model_error_floor``, so the far
+    field, measured to 1e-6 of the peak, is fitted as hard as the hit) or ``both``. Measured on
+    a simulated veined plate (``scripts/bench_fit.py``, README): the energy form lowers the
+    held-out error of the homogeneous fit from 0.367 to 0.283 and of the full model from 0.357
+    to 0.286; ``asinh`` leans on the far field, where an edge or the far side of a thin object
+    departs from any half-space profile. ``model_error_floor``: ``delta`` of the asinh form.
+    """
 
     model_error_floor: float = 0.02
-    form: str = "asinh"
+    form: str = "energy"
 
 
 @dataclass

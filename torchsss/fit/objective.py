@@ -62,13 +62,17 @@ def energy_loss(pred, obs, sigma, mask) -> torch.Tensor:
 def data_loss(pred, obs, sigma, mask, form: str = "asinh",
               model_error_floor: float = 0.02) -> torch.Tensor:
     """The data term of ``loss.form``: ``asinh`` (:func:`impulse_loss`), ``energy``
-    (:func:`energy_loss`) or ``both`` (their sum)."""
+    (:func:`energy_loss`) or ``both`` (their sum).
+
+    The energy form is not rescaled by ``1 / delta^2``: against the default regularizers that
+    makes the maps follow the training hits and not transfer (measured on a veined plate: the
+    prior's held-out error 1.18 scaled against 0.31 unscaled, the homogeneous fit's 0.28)."""
     if form == "asinh":
         return impulse_loss(pred, obs, sigma, mask, model_error_floor)
+    energy = energy_loss(pred, obs, sigma, mask)
     if form == "energy":
-        return energy_loss(pred, obs, sigma, mask)
-    return impulse_loss(pred, obs, sigma, mask, model_error_floor) + energy_loss(
-        pred, obs, sigma, mask)
+        return energy
+    return impulse_loss(pred, obs, sigma, mask, model_error_floor) + energy
 
 
 def neighbour_edges(model: HierarchicalTransfer) -> torch.Tensor:
