@@ -47,7 +47,8 @@ class TestFitProfile:
     def test_channels(self):
         sa, sp = [0.0032, 0.017, 0.048], [2.19, 2.62, 3.00]  # Jensen 2001 skimmed milk-like
         rd, se = noisy_profile(sa, sp, 1.3, "dipole", seed=3, channels=True)
-        f = fit_profile(EDGES, rd, se, 1.3)
+        # the dipole's own profile: name the model (the default is robin since issue 12)
+        f = fit_profile(EDGES, rd, se, 1.3, model="dipole")
         assert f.sigma_a.shape == (3,)
         np.testing.assert_allclose(f.sigma_a, sa, rtol=0.05)
         np.testing.assert_allclose(f.sigma_s_prime, sp, rtol=0.02)
@@ -160,3 +161,168 @@ class TestCLI:
         with np.load(out) as z:
             assert float(z["T_total"]) > 0.5 and np.isfinite(float(z["thickness"]))
             assert z["exitance"].shape == (64, 64)
+
+
+# ------------------------------------------------------------------------------------------
+# issue 12: the Robin model, r_min, the misfit warning
+
+
+def _brute_robin_annulus(lo, hi, sa, sp, eta, panels=400, n=16):
+    # reference: the annulus mean of robin_rd by composite Gauss-Legendre (400 panels x 16 nodes)
+    from scipy.special import roots_legendre
+
+    from torchsss.physics.robin import robin_rd
+
+    x, w = roots_legendre(n)
+    e = np.linspace(lo, hi, panels + 1)
+    a, b = e[:-1, None], e[1:, None]
+    r = 0.5 * (a + b) + 0.5 * (b - a) * x
+    R = robin_rd(torch.as_tensor(r), sa, sp, eta).numpy()
+    return float((0.5 * (b - a) * w * 2.0 * np.pi * r * R).sum() / (np.pi * (hi**2 - lo**2)))
+
+
+class TestRobinAnnulus:
+    @pytest.mark.parametrize("sa,sp,eta", [(0.02, 1.0, 1.4), (0.1, 1.0, 1.0), (0.003, 2.2, 1.3),
+                                           (0.5, 10.0, 1.5)])
+    def test_against_brute_force(self, sa, sp, eta):
+        from torchsss.physics.profile_fit import robin_rd_annulus
+
+        # fine bins from 0, wide bins, and a bin far out
+        edges = np.r_[np.linspace(0.0, 2.0, 11), 3.0, 5.0, 8.0]
+        got = robin_rd_annulus(torch.as_tensor(edges[:-1]), torch.as_tensor(edges[1:]),
+                               sa, sp, eta).numpy()
+        ref = np.array([_brute_robin_annulus(lo, hi, sa, sp, eta)
+                        for lo, hi in zip(edges[:-1], edges[1:], strict=True)])
+        np.testing.assert_allclose(got, ref, rtol=5e-4)
+
+    def test_broadcast_and_grad(self):
+        from torchsss.physics.profile_fit import robin_rd_annulus
+
+        lo = torch.linspace(0.0, 4.0, 9, dtype=torch.float64)
+        sa = torch.tensor([[0.01], [0.1]], dtype=torch.float64, requires_grad=True)
+        sp = torch.tensor(1.5, dtype=torch.float64, requires_grad=True)
+        m = robin_rd_annulus(lo, lo + 0.5, sa, sp, 1.3)
+        assert m.shape == (2, 9) and m.dtype == torch.float64
+        m.log().sum().backward()
+        assert torch.isfinite(sa.grad).all() and torch.isfinite(sp.grad)
+        # more absorption, less light everywhere
+        assert bool((m[1] < m[0]).all())
+
+
+def robin_profile(sa, sp, eta, edges=EDGES):
+    from torchsss.physics.profile_fit import robin_rd_annulus
+
+    lo, hi = torch.as_tensor(edges[:-1]), torch.as_tensor(edges[1:])
+    return robin_rd_annulus(lo, hi, sa, sp, eta).numpy()
+
+
+class TestFitProfileRobin:
+    @pytest.mark.parametrize("r_min", [None, "auto", 1.0])
+    def test_noise_free_recovers(self, r_min):
+        sa, sp, eta = 0.05, 1.2, 1.3
+        rd = robin_profile(sa, sp, eta)
+        f = fit_profile(EDGES, rd, 0.01 * rd, eta, r_min=r_min)
+        assert f.model == "robin"  # the default
+        assert f.sigma_a == pytest.approx(sa, rel=1e-4)
+        assert f.sigma_s_prime == pytest.approx(sp, rel=1e-4)
+        assert f.warning is None and f.chi2 < 1e-6
+        if r_min == "auto":  # the first bin edge at or beyond 0.25 / sigma_t' = 0.2 mm
+            assert f.r_min == pytest.approx(0.25) and f.n_bins == 79
+        elif r_min == 1.0:
+            assert f.r_min == 1.0 and f.n_bins == 76
+        else:
+            assert f.r_min == 0.0 and f.n_bins == 80
+
+    def test_r_min_errors(self):
+        rd = robin_profile(0.05, 1.2, 1.3)
+        with pytest.raises(ValueError, match=r"fit_profile\(\): r_min must be 'auto', None or a "
+                                             r"number >= 0 \[mm\]; got -1"):
+            fit_profile(EDGES, rd, 0.01 * rd, 1.3, r_min=-1.0)
+        with pytest.raises(ValueError, match=r"fit_profile\(\): r_min must be .*; got 'near'"):
+            fit_profile(EDGES, rd, 0.01 * rd, 1.3, r_min="near")
+        with pytest.raises(ValueError, match=r"fit_profile\(\): r_min must leave at least 3 "
+                                             r"bins with Rd > 0 \(r_min <= 19.25 mm here\); "
+                                             r"got 19.5"):
+            fit_profile(EDGES, rd, 0.01 * rd, 1.3, r_min=19.5)
+
+    def test_channels_carry_r_min_and_warning(self):
+        edges = np.linspace(0.0, 10.0, 201)
+        rd = np.stack([robin_profile(0.01, 1.0, 1.3, edges), robin_profile(0.1, 3.0, 1.3, edges)])
+        f = fit_profile(edges, rd, 0.01 * rd, 1.3)
+        np.testing.assert_allclose(f.sigma_a, [0.01, 0.1], rtol=1e-4)
+        # auto: 0.25 / sigma_t' snapped up to the 0.05 mm edges
+        np.testing.assert_allclose(f.r_min, [0.25, 0.1])
+        assert f.warning.tolist() == [None, None]
+        d = f.as_dict()
+        assert d["warning"] == [None, None] and d["units"]["r_min"] == "mm"
+
+
+# a small seeded Monte Carlo profile (g = 0.5, eta = 1, reduced albedo 0.91; ~7 s eager on 2
+# cores): real transport, which no diffusion model describes within ~1 transport mean free path
+# of the source
+MC_CASE = dict(sigma_a=0.1, sigma_s=2.0, g=0.5, eta=1.0)
+MC_SP = MC_CASE["sigma_s"] * (1.0 - MC_CASE["g"])
+
+
+@pytest.fixture(scope="module")
+def mc_profile(tmp_path_factory):
+    from torchsss.physics.montecarlo import simulate_halfspace
+
+    res = simulate_halfspace(**MC_CASE, photons=30_000, r_edges=np.linspace(0.0, 8.0, 81),
+                             seed=13, compile=False)
+    path = tmp_path_factory.mktemp("mc") / "mc.npz"
+    np.savez(path, r_edges=res.r_edges, Rd=res.Rd, Rd_stderr=res.Rd_stderr, eta=res.eta,
+             sigma_a=res.sigma_a, sigma_s=res.sigma_s, g=res.g, photons=res.photons)
+    return res, str(path)
+
+
+class TestFitProfileMC:
+    def test_default_fit_and_dipole_far_off(self, mc_profile):
+        res, _ = mc_profile
+        # scripts/bench_profile_fit.py (12 media, 2e4-1e5 photons): the default (robin,
+        # r_min="auto") lands within -2..+32 % in sigma_a and -13..+28 % in sigma_s'; this
+        # medium measured +32 % / -9 % there, +32..+36 % / -6..-8 % over 4 seeds here
+        f = fit_profile(res.r_edges, res.Rd, res.Rd_stderr, res.eta)
+        assert f.model == "robin" and f.r_min == pytest.approx(0.3)
+        assert abs(f.sigma_a / MC_CASE["sigma_a"] - 1.0) < 0.5
+        assert abs(f.sigma_s_prime / MC_SP - 1.0) < 0.2
+        # the classical dipole over every bin: sigma_s' far off (measured +47 % there,
+        # +33..+71 % over 4 seeds here), with a warning
+        d = fit_profile(res.r_edges, res.Rd, res.Rd_stderr, res.eta, "dipole", r_min=None)
+        assert d.sigma_s_prime / MC_SP - 1.0 > 0.25
+        assert d.reduced_chi2 > 10
+        assert d.warning is not None and "\n" not in d.warning
+        assert d.warning.startswith(f"dipole fit: chi2/dof = {float(d.reduced_chi2):.4g} (> 3")
+        assert "try --r-min" in d.warning
+
+    def test_cli_warning_and_r_min(self, mc_profile, capsys):
+        _, path = mc_profile
+        assert main(["fit-profile", path, "--model", "dipole", "--r-min", "0", "--json"]) == 0
+        cap = capsys.readouterr()
+        fit = json.loads(cap.out)
+        assert fit["r_min"] == 0.0 and fit["r_min_rule"] == "fixed" and fit["n_bins"] == 80
+        assert fit["warning"] and "chi2/dof" in fit["warning"]
+        # one line on stderr, naming chi2/dof and the --r-min to try
+        assert cap.err.count("\n") == 1
+        assert cap.err.startswith("torchsss fit-profile: warning: dipole fit: chi2/dof = ")
+        r_try = float(cap.err.split("try --r-min ")[1].split()[0])
+        assert r_try > 0
+        # a fixed r_min in mm: bins with inner edge below it are left out
+        assert main(["fit-profile", path, "--model", "dipole", "--r-min", "1.0", "--json"]) == 0
+        fit = json.loads(capsys.readouterr().out)
+        assert fit["r_min"] == 1.0 and fit["n_bins"] == 70
+
+    @pytest.mark.parametrize("value,needle", [
+        ("-1", "--r-min must be 'auto' or a number >= 0 [mm]; got -1"),
+        ("near", "--r-min must be 'auto' or a number >= 0 [mm]; got 'near'"),
+        ("nan", "--r-min must be 'auto' or a number >= 0 [mm]; got nan"),
+        ("50", "--r-min 50: r_min must leave at least 3 bins with Rd > 0 (r_min <= "),
+    ])
+    def test_cli_bad_r_min(self, tmp_path, capsys, value, needle):
+        rd, se = noisy_profile(0.05, 1.2, 1.3, "dipole")
+        p = _write(tmp_path / "p.npz", r_edges=EDGES, Rd=rd, Rd_stderr=se, eta=1.3)
+        assert main(["fit-profile", p, "--r-min", value]) == 2
+        err = capsys.readouterr().err
+        assert needle in err and err.count("\n") == 1 and "Traceback" not in err
+        if value == "50":
+            assert err.rstrip().endswith("got 50")

@@ -2,18 +2,62 @@
 
 The profile is what ``torchsss mc`` writes (or a measurement in the same format): annulus edges
 ``r_edges`` [mm], annulus averages ``Rd`` [mm^-2] and their standard errors ``Rd_stderr``. The
-model is compared through its own exact annulus averages (``dipole.dipole_rd_annulus``),
-never through its value at the bin centre.
+model is compared through its own annulus averages, never through its value at the bin centre.
+
+Models (``MODELS``):
+
+=================  ==========================================================================
+``robin``          (default) the exact half-space solution of the diffusion equation with the
+                   Robin boundary, :func:`torchsss.physics.robin.robin_rd`; annulus averages by
+                   :func:`robin_rd_annulus` (Gauss-Legendre in ``r``, see below)
+``dipole``         the classical dipole (Jensen et al. 2001), exact annulus averages
+                   (``dipole.dipole_rd_annulus``)
+``better-dipole``  d'Eon 2012, exact annulus averages (``dipole.dipole_rd_annulus``)
+=================  ==========================================================================
+
+Robin annulus average of bin ``[r_lo, r_hi)``: Gauss-Legendre quadrature in ``r`` with the weight
+``2 pi r``, with the dipole's exact average as control variate (the ratio robin / dipole is smooth
+and O(1), so the quadrature error of the two sums cancels to first order)::
+
+    <R_robin> = <R_dipole>_exact * sum_k w_k r_k R_robin(r_k) / sum_k w_k r_k R_dipole(r_k)    (1)
+
+Near-source bins. No diffusion profile describes real transport near the entry point: within
+about one transport mean free path ``1 / sigma_t'`` (``sigma_t' = sigma_a + sigma_s'``) single
+scattering and the near-ballistic part dominate (the innermost Monte Carlo bins are 10-20x the
+diffusion value). Bins whose inner edge lies below ``r_min`` [mm] are left out.
+``r_min="auto"`` (the default) sets ``r_min = AUTO_R_MIN_MFP[model] / sigma_t'`` of the *fitted*
+medium: fit with every bin, set the cut from that fit (snapped up to a bin edge), refit from a
+fresh start, until the set of bins no longer changes (at most ``AUTO_ROUNDS = 4`` fits); it never
+leaves out more than half of the usable bins.
+
+Accuracy on real transport (``scripts/bench_profile_fit.py``: Monte Carlo half-spaces, g 0 / 0.5
+/ 0.9, eta 1 / 1.4, reduced albedo 0.98 / 0.91, sigma_s' = sigma_s (1 - g) = 1 /mm, r to 10 mm).
+The cut trades the near-field error against a degeneracy of the far field: beyond ~1 mean free
+path the diffusion profiles fit the Monte Carlo shape (chi2/dof ~ 1) with the wrong pair of
+coefficients (``r_min = 2 / sigma_t'``: robin sigma_a -98 to +157 %, sigma_s' -75 to +270 %, 8 of
+12 with chi2/dof < 3, i.e. without a warning), while every bin pulls sigma_s' up by 9-198 %. The
+auto cuts (0.25 mean free paths for robin and the dipole, 0.35 for the better dipole) minimize the
+worst case measured: robin sigma_a -2 to +32 %, sigma_s' -13 to +28 %; better dipole sigma_a -5
+to +40 %, sigma_s' -3 to +15 % (within 5 % / 3 % in 2 of 12 media). None reaches 5 % / 3 % in
+general: that needs a transport-accurate model near the source, not a cut.
 
 The fit is weighted least squares in log space: with ``theta = (ln sigma_a, ln sigma_s')`` it
 minimizes ``chi2 = sum_i ((ln M_i(theta) - ln Rd_i) / (Rd_stderr_i / Rd_i))^2`` over the bins with
-``Rd > 0`` (the relative standard error is the standard error of ``ln Rd``), starting from the
-best point of a coarse log grid and polished by L-BFGS (strong Wolfe line search) in float64.
-Uncertainties come from the Hessian at the optimum: ``cov(theta) = (H / 2)^-1`` with
-``H = d^2 chi2 / d theta^2``, mapped to the parameters by ``sd(sigma) = sigma sd(ln sigma)``.
-When the model does not describe the data (``chi2 / dof`` well above 1, e.g. the dipole against
-a Monte Carlo profile), these are statistical uncertainties of the best-fitting model, not of the
-material; ``scaled=True`` multiplies them by ``sqrt(chi2 / dof)``.
+``Rd > 0`` and ``r_lo >= r_min`` (the relative standard error is the standard error of
+``ln Rd``), starting from the best point of a coarse log grid and polished by L-BFGS (strong Wolfe
+line search) in float64. Uncertainties come from the Hessian at the optimum:
+``cov(theta) = (H / 2)^-1`` with ``H = d^2 chi2 / d theta^2``, mapped to the parameters by
+``sd(sigma) = sigma sd(ln sigma)``.
+
+Model misfit. When ``chi2 / dof > CHI2_WARN = 3`` the model does not describe the data (for a
+correct model ``chi2 / dof = 1 +- sqrt(2 / dof)``, i.e. 1 +- 0.14 for 100 bins, and Monte Carlo
+standard errors from 32 batches scatter by ~25 %: 3 is far outside both, while a misfit of twice
+the noise per bin, chi2/dof ~ 4-5, is caught), and ``ProfileFit.warning`` says so in one line: the
+chi-square, the radius inside which half of it lies, and a larger ``r_min`` to try (the smallest
+of ``{1, 2, 3, 4, 6, 8} / sigma_t'`` beyond the cut used whose refit has ``chi2 / dof <= 3``, else
+the best of them). A cut that makes chi2 acceptable does not make the parameters right (above).
+The uncertainties are statistical uncertainties of the best-fitting model, not of the material;
+``scaled=True`` multiplies them by ``sqrt(chi2 / dof)``.
 """
 
 from __future__ import annotations
@@ -26,9 +70,29 @@ import torch
 
 from torchsss._checks import TorchSSSValueError, check_edges
 
-__all__ = ["ProfileFit", "ProfileFileError", "fit_profile", "load_profile", "MODELS"]
+__all__ = [
+    "ProfileFit",
+    "ProfileFileError",
+    "fit_profile",
+    "load_profile",
+    "robin_rd_annulus",
+    "MODELS",
+    "AUTO_R_MIN_MFP",
+    "CHI2_WARN",
+]
 
-MODELS = ("dipole", "better-dipole")
+MODELS = ("robin", "dipole", "better-dipole")
+# auto r_min: bins inside this many transport mean free paths 1 / sigma_t' of the fit are left out
+# (scripts/bench_profile_fit.py: per model, the cut with the smallest worst-case error on 12 MC
+# media; 0.5, 1 and 2 mean free paths do worse, 2 by up to +157 % in sigma_a, +270 % in sigma_s')
+AUTO_R_MIN_MFP = {"robin": 0.25, "dipole": 0.25, "better-dipole": 0.35}
+AUTO_ROUNDS = 4
+# chi2 / dof above which the fit carries a warning
+CHI2_WARN = 3.0
+# |ln sigma| bound inside the objective [ln mm^-1]
+THETA_MAX = 40.0
+# r_min candidates of the warning's suggestion [transport mean free paths]
+_SUGGEST_MFP = (1.0, 2.0, 3.0, 4.0, 6.0, 8.0)
 
 
 class ProfileFileError(ValueError):
@@ -45,8 +109,12 @@ class ProfileFit:
         correlation: correlation of ln sigma_a and ln sigma_s' at the optimum.
         chi2: weighted sum of squared log residuals; dof: bins used minus 2.
         residual_rms: RMS of the relative residuals ``M_i / Rd_i - 1`` over the bins used.
-        eta, model: what was fitted with. n_bins: bins used (``Rd > 0``).
+        eta, model: what was fitted with. n_bins: bins used (``Rd > 0``, ``r_lo >= r_min``).
         converged: L-BFGS reached its tolerance.
+        r_min: bins with inner edge below this were left out [mm] (0: none; with
+            ``r_min="auto"`` the value the iteration settled on, snapped to a bin edge).
+        warning: ``None``, or one line saying that the model does not describe the data
+            (``chi2 / dof > CHI2_WARN``) and which ``r_min`` to try (object array for channels).
     """
 
     sigma_a: float | np.ndarray
@@ -61,6 +129,8 @@ class ProfileFit:
     model: str
     n_bins: int | np.ndarray
     converged: bool | np.ndarray
+    r_min: float | np.ndarray = 0.0
+    warning: str | None | np.ndarray = None
 
     @property
     def reduced_chi2(self):
@@ -73,12 +143,67 @@ class ProfileFit:
 
         out = {k: conv(getattr(self, k)) for k in self.__dataclass_fields__}
         out["reduced_chi2"] = conv(self.reduced_chi2)
-        out["units"] = {"sigma_a": "mm^-1", "sigma_s_prime": "mm^-1"}
+        out["units"] = {"sigma_a": "mm^-1", "sigma_s_prime": "mm^-1", "r_min": "mm"}
         return out
 
 
-def _model_fn(model: str):
+# --------------------------------------------------------------------------------------------
+# Annulus averages of the models
+
+
+def robin_rd_annulus(r_lo, r_hi, sigma_a, sigma_s_prime, eta, nodes: int = 8,
+                     fresnel: str = "polynomial") -> torch.Tensor:
+    """Average of :func:`torchsss.physics.robin.robin_rd` over the annuli ``[r_lo, r_hi)`` [mm^-2].
+
+    Gauss-Legendre quadrature in ``r`` with ``nodes`` nodes per annulus and the weight ``2 pi r``,
+    with the dipole's exact average as control variate, eq. (1) of the module docstring.
+    Differentiable in all arguments; broadcasts; float64 in, float64 out.
+
+    Args:
+        r_lo, r_hi: inner and outer radii [mm], ``0 <= r_lo < r_hi < inf``, broadcastable.
+        sigma_a, sigma_s_prime: coefficients [mm^-1] (> 0), eta: index of the medium.
+        nodes: Gauss-Legendre nodes per annulus.
+
+    Returns:
+        The annulus averages, of the broadcast shape of the arguments.
+    """
+    from scipy.special import roots_legendre
+
+    from torchsss.physics.dipole import dipole_rd, dipole_rd_annulus
+    from torchsss.physics.robin import robin_rd
+
+    exact = dipole_rd_annulus(r_lo, r_hi, sigma_a, sigma_s_prime, eta, model="dipole",
+                              fresnel=fresnel)
+    dt, dev = exact.dtype, exact.device
+
+    def t(v):
+        return torch.as_tensor(v, dtype=dt, device=dev)[..., None]
+
+    x, w = roots_legendre(int(nodes))
+    x = torch.as_tensor(0.5 * (x + 1.0), dtype=dt, device=dev)
+    w = torch.as_tensor(0.5 * w, dtype=dt, device=dev)
+    lo, hi = t(r_lo), t(r_hi)
+    # nodes r_k in each annulus; the common factor 2 pi (r_hi - r_lo) cancels in the ratio (1)
+    r = lo + (hi - lo) * x
+    sa, sp, et = t(sigma_a), t(sigma_s_prime), t(eta)
+    wr = w * r
+    num = (wr * robin_rd(r, sa, sp, et, fresnel=fresnel)).sum(-1)
+    den = (wr * dipole_rd(r, sa, sp, et, fresnel=fresnel)).sum(-1)
+    return exact * num / den
+
+
+def _model_fn(model: str, coarse: bool = False):
+    """``f(r_lo, r_hi, sigma_a, sigma_s_prime, eta)``: the model's annulus averages; ``coarse``
+    (for the starting grid only) takes 2 quadrature nodes per bin for robin."""
     from torchsss.physics.dipole import dipole_rd_annulus
+
+    if model == "robin":
+        nodes = 2 if coarse else 8
+
+        def g(r_lo, r_hi, sigma_a, sigma_s_prime, eta):
+            return robin_rd_annulus(r_lo, r_hi, sigma_a, sigma_s_prime, eta, nodes=nodes)
+
+        return g
 
     def f(r_lo, r_hi, sigma_a, sigma_s_prime, eta):
         return dipole_rd_annulus(r_lo, r_hi, sigma_a, sigma_s_prime, eta, model=model)
@@ -86,38 +211,41 @@ def _model_fn(model: str):
     return f
 
 
-def _fit_one(r_lo, r_hi, rd, se, eta, model, max_iter, scaled, init):
-    fn = "fit_profile"
-    use = (rd > 0) & (se > 0)
-    n = int(use.sum())
-    if n < 3:
-        raise TorchSSSValueError(f"{fn}(): Rd must have at least 3 bins with Rd > 0 and "
-                                 f"Rd_stderr > 0; got {n}")
+# --------------------------------------------------------------------------------------------
+# The fit
+
+
+def _start_grid(lo, hi, y, s, eta_t, model):
+    """Coarse log grid of ``theta`` (scaled by the profile's extent) and the squared normalized
+    residual of every bin at every grid point: ``(G, 2)``, ``(G, n)``. The start of a fit over
+    any subset of these bins is the grid point with the least sum over that subset."""
     f64 = torch.float64
-    lo = torch.as_tensor(r_lo[use], dtype=f64)
-    hi = torch.as_tensor(r_hi[use], dtype=f64)
-    y = torch.log(torch.as_tensor(rd[use], dtype=f64))
-    s = torch.as_tensor(se[use] / rd[use], dtype=f64)  # sd of ln Rd
-    eta_t = torch.tensor(float(eta), dtype=f64)
+    r_scale = float(max(hi[-1].item(), 1e-6))
+    la = torch.linspace(math.log(1e-5), math.log(1e2), 36, dtype=f64) - math.log(r_scale / 10)
+    ls = torch.linspace(math.log(1e-2), math.log(1e3), 36, dtype=f64) - math.log(r_scale / 10)
+    grid = torch.stack(torch.meshgrid(la, ls, indexing="ij"), -1).reshape(-1, 2)
+    with torch.no_grad():
+        m = _model_fn(model, coarse=True)(lo, hi, torch.exp(grid[:, 0:1]),
+                                          torch.exp(grid[:, 1:2]), eta_t)
+        z2 = ((torch.log(torch.clamp(m, min=1e-300)) - y) / s) ** 2
+    z2 = torch.where(torch.isfinite(z2), z2, torch.full_like(z2, math.inf))
+    return grid, z2
+
+
+def _fit_bins(lo, hi, y, s, eta_t, model, max_iter, scaled, theta0):
+    """Weighted least squares in log space over the given bins (float64 tensors), from
+    ``theta0 = (ln sigma_a, ln sigma_s')``."""
+    n = lo.numel()
     f = _model_fn(model)
 
-    def chi2_of(theta):
+    def chi2_of(theta, f=f):
+        # a line search may probe far out: keep exp(theta) finite (chi2 is huge there anyway)
+        theta = torch.clamp(theta, -THETA_MAX, THETA_MAX)
         m = f(lo, hi, torch.exp(theta[..., 0:1]), torch.exp(theta[..., 1:2]), eta_t)
         res = (torch.log(torch.clamp(m, min=1e-300)) - y) / s
         return (res * res).sum(-1)
 
-    # start: the best point of a coarse log grid (scaled by the profile's extent)
-    if init is None:
-        r_scale = float(max(hi[-1].item(), 1e-6))
-        la = torch.linspace(math.log(1e-5), math.log(1e2), 36, dtype=f64) - math.log(r_scale / 10)
-        ls = torch.linspace(math.log(1e-2), math.log(1e3), 36, dtype=f64) - math.log(r_scale / 10)
-        grid = torch.stack(torch.meshgrid(la, ls, indexing="ij"), -1).reshape(-1, 1, 2)
-        with torch.no_grad():
-            c = chi2_of(grid)
-        c = torch.where(torch.isfinite(c), c, torch.full_like(c, math.inf))
-        theta0 = grid[int(torch.argmin(c)), 0].clone()
-    else:
-        theta0 = torch.log(torch.as_tensor(init, dtype=f64))
+    f64 = torch.float64
     theta = theta0.clone().requires_grad_(True)
     opt = torch.optim.LBFGS([theta], lr=1.0, max_iter=max_iter, tolerance_grad=1e-10,
                             tolerance_change=1e-14, history_size=20,
@@ -150,17 +278,117 @@ def _fit_one(r_lo, r_hi, rd, se, eta, model, max_iter, scaled, init):
         sd = torch.full((2,), math.inf, dtype=f64)
         corr = math.nan
     p = torch.exp(th)
-    m = f(lo, hi, p[0:1], p[1:2], eta_t)
+    with torch.no_grad():
+        m = f(lo, hi, p[0:1], p[1:2], eta_t)
     rel = m / torch.exp(y) - 1.0
-    return dict(
+    z = (torch.log(torch.clamp(m, min=1e-300)) - y) / s
+    out = dict(
         sigma_a=float(p[0]), sigma_s_prime=float(p[1]), sigma_a_stderr=float(p[0] * sd[0]),
         sigma_s_prime_stderr=float(p[1] * sd[1]), correlation=corr, chi2=chi2, dof=dof,
         residual_rms=float(torch.sqrt(torch.mean(rel * rel))), n_bins=n, converged=converged,
     )
+    return out, (z * z).numpy()
 
 
-def fit_profile(r_edges, Rd, Rd_stderr, eta: float, model: str = "dipole", *,
-                max_iter: int = 200, scaled: bool = False, init=None) -> ProfileFit:
+def _cut_at(r_lo, pos, r):
+    """The smallest inner edge ``>= r`` among the usable bins (``None`` if there is none)."""
+    cand = r_lo[pos & (r_lo >= r - 1e-12 * max(r, 1.0))]
+    return float(cand.min()) if cand.size else None
+
+
+def _fit_one(r_lo, r_hi, rd, se, eta, model, max_iter, scaled, init, r_min):
+    fn = "fit_profile"
+    pos = (rd > 0) & (se > 0)
+    n_pos = int(pos.sum())
+    if n_pos < 3:
+        raise TorchSSSValueError(f"{fn}(): Rd must have at least 3 bins with Rd > 0 and "
+                                 f"Rd_stderr > 0; got {n_pos}")
+    f64 = torch.float64
+    eta_t = torch.tensor(float(eta), dtype=f64)
+
+    def data(use):
+        y = torch.log(torch.as_tensor(rd[use], dtype=f64))
+        s = torch.as_tensor(se[use] / rd[use], dtype=f64)  # sd of ln Rd
+        return (torch.as_tensor(r_lo[use], dtype=f64), torch.as_tensor(r_hi[use], dtype=f64),
+                y, s)
+
+    grid = []  # the start grid over all usable bins, computed once, on first need
+
+    def fit_cut(cut, theta0):
+        use = pos & (r_lo >= cut) if cut > 0 else pos
+        if theta0 is None:
+            if not grid:
+                grid.extend(_start_grid(*data(pos), eta_t, model))
+            c = grid[1][:, torch.as_tensor(use[pos])].sum(-1)
+            theta0 = grid[0][int(torch.argmin(c))].clone()
+        out, z2 = _fit_bins(*data(use), eta_t, model, max_iter, scaled, theta0)
+        out["r_min"] = float(cut)
+        return out, z2, r_hi[use]
+
+    theta0 = None if init is None else torch.log(torch.as_tensor(init, dtype=f64))
+    if r_min != "auto":
+        cut = float(r_min or 0.0)
+        n_use = int((pos & (r_lo >= cut)).sum())
+        if n_use < 3:
+            top = np.sort(r_lo[pos])[-3]
+            raise TorchSSSValueError(f"{fn}(): r_min must leave at least 3 bins with Rd > 0 "
+                                     f"(r_min <= {top:g} mm here); got {cut:g}")
+        out, z2, r_out = fit_cut(cut, theta0)
+    else:
+        # auto: r_min = AUTO_R_MIN_MFP[model] / sigma_t' of the fit, refitted until the bins settle;
+        # never more than half of the usable bins left out
+        cap = float(np.sort(r_lo[pos])[n_pos - max(3, (n_pos + 1) // 2)])
+        cut = 0.0
+        out, z2, r_out = fit_cut(cut, theta0)
+        for _ in range(AUTO_ROUNDS - 1):
+            want = AUTO_R_MIN_MFP[model] / (out["sigma_a"] + out["sigma_s_prime"])
+            snapped = _cut_at(r_lo, pos, want)
+            new = cap if snapped is None else min(snapped, cap)
+            if new == cut:
+                break
+            cut = new
+            # a fresh start each round: the all-bins fit can sit in the degenerate valley
+            # (sigma_a -> 0, sigma_s' large) that a warm start would not leave
+            out, z2, r_out = fit_cut(cut, theta0)
+    out["warning"] = _misfit_warning(out, z2, r_out, r_lo, pos, fit_cut, model)
+    return out
+
+
+def _misfit_warning(out, z2, r_out, r_lo, pos, fit_cut, model):
+    """One line when ``chi2 / dof > CHI2_WARN``, else ``None`` (see the module docstring)."""
+    dof = max(out["dof"], 1)
+    red = out["chi2"] / dof
+    if not (red > CHI2_WARN):
+        return None
+    # the radius inside which half of the chi-square lies
+    cum = np.cumsum(z2)
+    r_half = float(r_out[int(np.searchsorted(cum, 0.5 * cum[-1]))])
+    sigma_t = out["sigma_a"] + out["sigma_s_prime"]
+    n_keep = min(int(pos.sum()), max(5, int(pos.sum()) // 4))  # a suggestion keeps >= 5 bins
+    top = float(np.sort(r_lo[pos])[-n_keep])
+    tried = []
+    for c in _SUGGEST_MFP:
+        cut = _cut_at(r_lo, pos, c / sigma_t)
+        if cut is None or cut <= out["r_min"] or cut > top or any(t[0] == cut for t in tried):
+            continue
+        o = fit_cut(cut, None)[0]  # what `--r-min cut` would give: a fresh start
+        tried.append((cut, o["chi2"] / max(o["dof"], 1)))
+        if tried[-1][1] <= CHI2_WARN:
+            break
+    head = (f"{model} fit: chi2/dof = {red:.4g} (> {CHI2_WARN:g}, {out['n_bins']} bins from "
+            f"r = {out['r_min']:.3g} mm): the model does not describe the profile; half of "
+            f"chi2 lies inside r = {r_half:.3g} mm")
+    if not tried:
+        return head
+    good = [t for t in tried if t[1] <= CHI2_WARN]
+    cut, red2 = good[0] if good else min(tried, key=lambda t: t[1])
+    return (f"{head}; try --r-min {cut:.6g} (r_min={cut:.6g} mm: chi2/dof {red2:.3g}; a larger "
+            f"cut can still bias sigma_a up and sigma_s' down)")
+
+
+def fit_profile(r_edges, Rd, Rd_stderr, eta: float, model: str = "robin", *,
+                r_min: float | str | None = "auto", max_iter: int = 200, scaled: bool = False,
+                init=None) -> ProfileFit:
     """Fit ``sigma_a`` and ``sigma_s_prime`` to a binned radial profile (see module docstring).
 
     Args:
@@ -169,13 +397,17 @@ def fit_profile(r_edges, Rd, Rd_stderr, eta: float, model: str = "dipole", *,
         Rd_stderr: same shape, standard errors [mm^-2]; bins with ``Rd <= 0`` or
             ``Rd_stderr <= 0`` are left out.
         eta: index of the medium (outside 1).
-        model: ``"dipole"`` or ``"better-dipole"``.
+        model: ``"robin"`` (default), ``"dipole"`` or ``"better-dipole"``.
+        r_min: leave out the bins whose inner edge is below ``r_min`` [mm]; ``"auto"`` (default)
+            ``AUTO_R_MIN_MFP[model] / sigma_t'`` of the fit (0.25 transport mean free paths for
+            robin), iterated; ``None`` or 0 keeps every bin.
         max_iter: L-BFGS iterations.
         scaled: multiply the uncertainties by ``sqrt(max(chi2 / dof, 1))``.
         init: optional starting ``(sigma_a, sigma_s_prime)`` instead of the grid search.
 
     Returns:
-        :class:`ProfileFit` with floats, or ``(C,)`` arrays for a ``(C, B)`` profile.
+        :class:`ProfileFit` with floats, or ``(C,)`` arrays for a ``(C, B)`` profile
+        (``warning`` an object array of ``str`` or ``None``).
     """
     fn = "fit_profile"
     if model not in MODELS:
@@ -187,15 +419,34 @@ def fit_profile(r_edges, Rd, Rd_stderr, eta: float, model: str = "dipole", *,
         raise TorchSSSValueError(f"{fn}(): eta must be a real number; got {eta!r}") from None
     if not (math.isfinite(eta) and eta > 0):
         raise TorchSSSValueError(f"{fn}(): eta must be finite and > 0; got {eta}")
+    r_min = _check_r_min(fn, r_min)
     squeeze = rd.ndim == 1
     rd2, se2 = np.atleast_2d(rd), np.atleast_2d(se)
-    rows = [_fit_one(e[:-1], e[1:], rd2[c], se2[c], eta, model, max_iter, scaled, init)
+    rows = [_fit_one(e[:-1], e[1:], rd2[c], se2[c], eta, model, max_iter, scaled, init, r_min)
             for c in range(rd2.shape[0])]
     if squeeze:
         vals = rows[0]
     else:
-        vals = {k: np.asarray([r[k] for r in rows]) for k in rows[0]}
+        vals = {k: np.asarray([r[k] for r in rows], dtype=object if k == "warning" else None)
+                for k in rows[0]}
     return ProfileFit(eta=eta, model=model, **vals)
+
+
+def _check_r_min(fn, r_min):
+    if r_min is None or (isinstance(r_min, str) and r_min == "auto"):
+        return r_min
+    if isinstance(r_min, (str, bytes, bool)):
+        raise TorchSSSValueError(f"{fn}(): r_min must be 'auto', None or a number >= 0 [mm]; "
+                                 f"got {r_min!r}")
+    try:
+        v = float(r_min)
+    except (TypeError, ValueError):
+        raise TorchSSSValueError(f"{fn}(): r_min must be 'auto', None or a number >= 0 [mm]; "
+                                 f"got {r_min!r}") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise TorchSSSValueError(f"{fn}(): r_min must be 'auto', None or a number >= 0 [mm]; "
+                                 f"got {v:g}")
+    return v
 
 
 def _validate(pre, r_edges, Rd, Rd_stderr, err):
