@@ -62,6 +62,15 @@ TABLE_PATH = Path(__file__).with_name("tables") / "robin_q.npz"
 RHO_SCALE = 0.05
 
 
+def _medium(fn: str, sigma_a, sigma_s_prime, A) -> tuple[float, float]:
+    """Check the medium (each > 0 and finite) and return ``(sigma_t', D)``."""
+    for name, v in (("sigma_a", sigma_a), ("sigma_s_prime", sigma_s_prime), ("A", A)):
+        if not (np.isfinite(v) and v > 0):
+            raise TorchSSSValueError(f"{fn}(): {name} must be > 0; got {v}")
+    sigma_t = sigma_a + sigma_s_prime
+    return sigma_t, 1.0 / (3.0 * sigma_t)
+
+
 def robin_halfspace_exitance(r, sigma_a: float, sigma_s_prime: float, A: float,
                              z0: float | None = None, nodes: int = 24,
                              decay: float = 45.0) -> np.ndarray:
@@ -79,12 +88,8 @@ def robin_halfspace_exitance(r, sigma_a: float, sigma_s_prime: float, A: float,
     Returns:
         ``M(r)`` [mm^-2 per unit source power].
     """
+    sigma_t, D = _medium("robin_halfspace_exitance", sigma_a, sigma_s_prime, A)
     fn = "robin_halfspace_exitance"
-    for name, v in (("sigma_a", sigma_a), ("sigma_s_prime", sigma_s_prime), ("A", A)):
-        if not (np.isfinite(v) and v > 0):
-            raise TorchSSSValueError(f"{fn}(): {name} must be > 0; got {v}")
-    sigma_t = sigma_a + sigma_s_prime
-    D = 1.0 / (3.0 * sigma_t)
     z0 = 1.0 / sigma_t if z0 is None else float(z0)
     if not (np.isfinite(z0) and z0 > 0):
         raise TorchSSSValueError(f"{fn}(): z0 must be > 0; got {z0}")
@@ -139,12 +144,7 @@ def robin_halfspace_fluence(rho, z, sigma_a: float, sigma_s_prime: float, A: flo
         ``(phi, dphi_drho, dphi_dz)`` float64 arrays [W mm^-2 per W, and per mm]; singular
         (inf) at the source itself.
     """
-    fn = "robin_halfspace_fluence"
-    for name, v in (("sigma_a", sigma_a), ("sigma_s_prime", sigma_s_prime), ("A", A)):
-        if not (np.isfinite(v) and v > 0):
-            raise TorchSSSValueError(f"{fn}(): {name} must be > 0; got {v}")
-    sigma_t = sigma_a + sigma_s_prime
-    D = 1.0 / (3.0 * sigma_t)
+    sigma_t, D = _medium("robin_halfspace_fluence", sigma_a, sigma_s_prime, A)
     sigma_tr = np.sqrt(sigma_a / D)
     z0 = 1.0 / sigma_t if z0 is None else float(z0)
     ell = 2.0 * A * D
