@@ -132,3 +132,19 @@ class TestShippedExample:
         r = subprocess.run([sys.executable, "-c", blocks[0]], cwd=EXPORTS, capture_output=True,
                            text=True, timeout=120)
         assert r.returncode == 0, r.stderr[-2000:]
+
+
+@pytest.mark.slow
+@pytest.mark.onnx
+def test_quick_demo_error_bounds(tmp_path):
+    """The quick demo (the README's first command at --quick, ~25 s) predicts unseen laser hits
+    and relights within bounds, and no worse than the converged homogeneous baseline.
+    Measured 2026-12-16: held-out 0.311, baseline 0.322, relight 0.133 (bounds ~25 % above)."""
+    from torchsss.demo import QUICK
+
+    m = run_demo(tmp_path / "quick", settings=QUICK, progress=False)
+    assert m["heldout_rel_l2"] < 0.39
+    assert m["baseline_homogeneous_rel_l2"] < 0.41
+    assert m["relight_rel_l2"] < 0.17
+    assert m["heldout_rel_l2"] < 1.05 * m["baseline_homogeneous_rel_l2"]
+    assert m["onnx_max_rel_err"] <= 1e-5
