@@ -208,6 +208,22 @@ class TestFit:
         assert float(((rec - ref).abs() / ref).median()) < 0.05
         assert float(model.prior.eta().detach()) == pytest.approx(1.3, abs=0.1)
 
+    def test_homogeneous_start(self):
+        """``model.init = "homogeneous"``: the maps are fitted as one material (constant per
+        channel, corrections untouched) and that lowers the data loss from the preset's."""
+        cfg = small_config(model={"residuals": False, "init": "homogeneous",
+                                  "sigma_a": [0.2], "sigma_s_prime": [3.0]},
+                           optim={"steps": 0, "init_steps": 60, "batch_size": 8, "lr": 0.05})
+        truth, _ = truth_model(small_config(model={"residuals": False}))
+        data = synthetic_data(truth, list(range(0, truth.n_texels, 7)))
+        model, _ = F.build_model(plane_atlas(), cfg, 1)
+        losses = F.homogeneous_start(model, data, list(range(len(data))), cfg, 60)
+        assert len(losses) == 60 and losses[-1] < 0.2 * losses[0]
+        for m in (model.prior.log_sigma_a, model.prior.log_sigma_s_prime):
+            assert float(m.detach().std()) < 1e-6
+        with pytest.raises(F.FitConfigError, match="model.init must be one of"):
+            small_config(model={"init": "truth"})
+
     def test_resume_gives_the_uninterrupted_result(self, tmp_path):
         cfg = small_config()
         truth, build = truth_model(cfg)

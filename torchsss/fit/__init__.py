@@ -47,10 +47,17 @@ from torchsss.fit.loop import (
     build_model,
     fit,
     fit_dataset,
+    homogeneous_start,
     load_impulses,
     make_split,
 )
-from torchsss.fit.objective import impulse_loss, neighbour_edges, regularization
+from torchsss.fit.objective import (
+    data_loss,
+    energy_loss,
+    impulse_loss,
+    neighbour_edges,
+    regularization,
+)
 
 __all__ = [
     # config
@@ -64,6 +71,8 @@ __all__ = [
     "merge_config",
     # objective
     "impulse_loss",
+    "energy_loss",
+    "data_loss",
     "regularization",
     "neighbour_edges",
     # evaluate
@@ -89,4 +98,5 @@ __all__ = [
     "build_model",
     "fit",
     "fit_dataset",
+    "homogeneous_start",
 ]

@@ -66,7 +66,10 @@ class ModelConfig:
     ``far_radius_mm = 0`` keeps every vertex pair beyond the split. ``residuals = false`` gives
     the physical model (maps and eta only); the per-part switches refine that. ``profile`` is
     the prior's radial profile: ``robin`` (the exact half-space diffusion solution; default),
-    ``dipole``, ``better-dipole``.
+    ``dipole``, ``better-dipole``. ``init``: ``material`` (default) starts the fit from the
+    preset; ``homogeneous`` first fits the maps as one material for ``optim.init_steps`` steps
+    (``fit.homogeneous_start``). Not the default: on the model's own data it slows the maps'
+    recovery (tests/test_fit.py: 0.080 instead of < 0.03 after 150 steps).
     """
 
     material: str = "marble"
@@ -88,6 +91,7 @@ class ModelConfig:
     footprint_samples: int = 4
     profile: str = "robin"
     learn_eta: bool = True
+    init: str = "material"
 
 
 @dataclass
@@ -100,6 +104,7 @@ class OptimConfig:
     lr_maps_scale: float = 1.0
     lr_final_fraction: float = 0.05
     warmup_steps: int = 50
+    init_steps: int = 200
 
 
 @dataclass
@@ -255,6 +260,10 @@ def _validate(cfg: FitConfig, source: str) -> None:
             bad(f"optim.{k}", "be > 0", getattr(o, k))
     if not 0 < o.lr_final_fraction <= 1:
         bad("optim.lr_final_fraction", "lie in (0, 1]", o.lr_final_fraction)
+    if m.init not in ("homogeneous", "material"):
+        bad("model.init", "be one of ['homogeneous', 'material']", m.init)
+    if o.init_steps < 0:
+        bad("optim.init_steps", "be >= 0 (0 = no homogeneous start)", o.init_steps)
     if o.warmup_steps < 0:
         bad("optim.warmup_steps", "be >= 0", o.warmup_steps)
     if cfg.loss.form not in LOSS_FORMS:

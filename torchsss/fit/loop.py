@@ -19,6 +19,7 @@ the fit room's config, objective, checkpoint and evaluate modules: never the rep
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 import time
@@ -42,6 +43,7 @@ from torchsss.io.files import sha256_file, write_json
 from torchsss.model import HierarchicalTransfer, build_transfer
 
 __all__ = [
+    "homogeneous_start",
     "ImpulseData",
     "FitResult",
     "load_impulses",
@@ -319,6 +321,48 @@ def _mean(xs):
     return float(sum(xs) / len(xs)) if xs else float("nan")
 
 
+def homogeneous_start(model: HierarchicalTransfer, data: ImpulseData, train, config: FitConfig,
+                      steps: int) -> list[float]:
+    """Fit the maps as one homogeneous material first (``model.init = "homogeneous"``, opt-in).
+
+    Adam on the physical parameters only (the learned corrections stay at zero), each step's maps
+    projected onto their per-channel mean (log space): the homogeneous model, fitted inside the
+    full one, with the data term alone (constant maps pay no smoothness). The full fit then starts
+    from the best single material instead of the preset: on a veined plate this lowers the
+    maps' held-out error beyond 2 mm from 0.524 to 0.385 (README). Returns the loss per step.
+    """
+    cfg, o = config, config.optim
+    dev = model.prior.log_sigma_a.device
+    p = model.prior
+    params = [q for q in model.physical_parameters() if q.requires_grad]
+    opt = torch.optim.Adam(params, lr=o.lr * o.lr_maps_scale)
+    sched = dataclasses.replace(o, steps=steps, warmup_steps=min(o.warmup_steps, steps // 4))
+    train_t = torch.as_tensor(list(train), dtype=torch.long)
+
+    def project():
+        for m in (p.log_sigma_a, p.log_sigma_s_prime):
+            m.copy_(m.mean(1, keepdim=True).expand_as(m))
+
+    losses = []
+    with torch.no_grad():
+        project()
+    for step in range(steps):
+        for gr in opt.param_groups:
+            gr["lr"] = o.lr * o.lr_maps_scale * _lr_factor(step, sched)
+        sel = train_t[_batch(step, len(train_t), o.batch_size, cfg.seed + 104_729)]
+        pred = model.impulse_response(data.texel[sel].to(dev), data.channel[sel].to(dev))
+        loss = data_loss(pred, data.response[sel].to(dev).to(pred.dtype),
+                         data.sigma[sel].to(dev).to(pred.dtype), data.mask[sel].to(dev),
+                         cfg.loss.form, cfg.loss.model_error_floor)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            project()
+        losses.append(float(loss.detach()))
+    return losses
+
+
 def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, train=None,
         holdout=None, out=None, build=None, data_info=None, resume_from: dict | None = None,
         progress: bool = True, callback=None) -> FitResult:
@@ -366,6 +410,9 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
             opt.load_state_dict(resume_from["optimizer"])
         history = resume_from.get("history") or history
         start = int(resume_from["step"])
+    if (start == 0 and cfg.model.init == "homogeneous" and cfg.optim.init_steps
+            and not model.prior.homogeneous):
+        history["init_loss"] = homogeneous_start(model, data, train, cfg, cfg.optim.init_steps)
     edges = neighbour_edges(model)
     with torch.no_grad():
         init_log = None
