@@ -19,6 +19,7 @@ below the homogeneous model, full < prior < homogeneous, and the full fit under 
 CPU cores.
 
     .venv/bin/python scripts/bench_fit.py --data /tmp/marble      # simulates it when missing
+    .venv/bin/python scripts/bench_fit.py --data /tmp/plate --object plate   # the veined plate
     .venv/bin/python scripts/bench_fit.py --data DIR --config FIT.toml --json
 """
 
@@ -128,6 +129,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default="/tmp/torchsss-bench-marble",
                     help="impulse dataset folder (simulated with the defaults when missing)")
+    ap.add_argument("--object", choices=["sphere", "plate"], default="sphere",
+                    help="what to simulate when --data is missing: the simulator's default "
+                         "veined sphere, or the veined plate (24 x 24 x 7.2 mm, marble-broad, "
+                         "0.5 mm texels, analytic near field, camera above, 192 impulses)")
     ap.add_argument("--config", help="FIT.toml for the full model (baselines override it)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = config/default)")
     ap.add_argument("--report", help="write the full model's report (PNG + JSON) here")
@@ -144,9 +149,14 @@ def main(argv=None) -> int:
     if not (root / "manifest.json").is_file():
         from torchsss.simulate import simulate_dataset
 
-        print(f"simulating the default veined-marble sphere into {root} ...", file=sys.stderr)
+        print(f"simulating the veined {args.object} into {root} ...", file=sys.stderr)
         t0 = time.perf_counter()
-        simulate_dataset(root, progress=args.progress)
+        if args.object == "plate":
+            simulate_dataset(root, object="plate", material="marble-broad", size_mm=24.0,
+                             texels_per_mm=2.0, impulses=64, view_dirs=[[0.0, 0.0, 1.0]],
+                             progress=args.progress)
+        else:
+            simulate_dataset(root, progress=args.progress)
         print(f"  done in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     ds = ImpulseDataset(root)
     base = load_config(args.config)

@@ -8,6 +8,7 @@ interpolated log-linearly, so a field is defined at any wavelength, not at three
 Presets (:func:`preset_names`, :func:`make_field`):
 
 - ``marble-veined``: white marble (Jensen et al. 2001) with dark veins from 3-D gradient noise.
+- ``marble-broad``: the same with veins 3-4x wider (~1.2 mm), resolvable by 0.5 mm texels.
 - ``skin-layered``: a three-layer skin-like slab (epidermis / dermis / subcutis), undulating
   interfaces; spectral shapes after Jacques 2013, thicknesses scaled up so that a 0.25-0.5 mm
   voxel grid resolves them. Illustrative, not a measured skin.
@@ -356,7 +357,7 @@ _SUBCUTIS = Medium(
     _power_law(1.6, 0.8),
 )
 
-_PRESETS = ("marble-veined", "skin-layered", "inclusions")
+_PRESETS = ("marble-veined", "marble-broad", "skin-layered", "inclusions")
 
 
 def preset_names() -> list[str]:
@@ -394,9 +395,12 @@ def make_field(name: str, *, seed: int = 0, wavelengths_nm=DEFAULT_WAVELENGTHS_N
     wl = _wavelengths(fn, wavelengths_nm)
     b = _bounds(fn, bounds)
     size = float(np.min(b[1] - b[0]))
-    if name == "marble-veined":
+    if name in ("marble-veined", "marble-broad"):
+        # marble-broad: the same veins, 3-4x wider (sharpness 1.5: ~1.2 mm at a 10 mm period
+        # instead of ~0.35 mm), so that a fit's 0.5 mm texels and ~2 mm hit spacing can see them
         return MarbleField(name, eta=1.5, wavelengths_nm=wl, seed=seed, base=_MARBLE, vein=_VEIN,
-                           vein_period_mm=max(4.0, 0.4 * size), noise_scale_mm=max(3.0, 0.3 * size))
+                           vein_period_mm=max(4.0, 0.4 * size), noise_scale_mm=max(3.0, 0.3 * size),
+                           sharpness=6.0 if name == "marble-veined" else 1.5)
     if name == "skin-layered":
         return LayeredField(name, eta=1.4, wavelengths_nm=wl, seed=seed,
                             layers=(_EPIDERMIS, _DERMIS, _SUBCUTIS), thicknesses_mm=(0.5, 2.0),
