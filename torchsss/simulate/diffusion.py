@@ -195,6 +195,17 @@ class VoxelGrid:
             vals = vals / tot[cols]
         return sp.csc_matrix((vals, (rows, cols)), shape=(self.num_voxels, len(p)))
 
+    def neighbours(self, voxels) -> np.ndarray:
+        """``(6, k)`` int64: the unknown number of each of ``voxels``' six face neighbours
+        (-1 where the neighbour is outside), in the order of the boundary faces' directions."""
+        ijk = self.ijk[np.asarray(voxels, dtype=np.int64)]
+        out = np.empty((len(_DIRS), len(ijk)), dtype=np.int64)
+        for k, (axis, sign) in enumerate(_DIRS):
+            nb = ijk.copy()
+            nb[:, axis] += sign
+            out[k] = self.index[nb[:, 0], nb[:, 1], nb[:, 2]]
+        return out
+
     def voxels_within(self, point, radius: float) -> np.ndarray:
         """Sorted unknown numbers of the voxels whose centres lie within ``radius`` [mm] of
         ``point (3,)`` [mm]."""

@@ -266,14 +266,8 @@ class SurfaceSimulator:
         # discrete residual -K (w phi_0) everywhere (exact algebra for the plain voxel rows) ...
         rhs = -(sol.K @ phi0)
         # ... replaced by the analytic one in the cells whose six neighbours are all in the window
-        idx = g.index
-        ijk = g.ijk[near]
-        inner = np.ones(near.size, bool)
-        for axis, sign in ((0, -1), (0, 1), (1, -1), (1, 1), (2, -1), (2, 1)):
-            nb = ijk.copy()
-            nb[:, axis] += sign
-            j = idx[nb[:, 0], nb[:, 1], nb[:, 2]]
-            inner &= (j < 0) | w[np.maximum(j, 0)]
+        nbr = g.neighbours(near)
+        inner = np.all((nbr < 0) | w[np.maximum(nbr, 0)], axis=0)
         # ... and whose boundary faces face like the hit: the analytic split needs a voxel face
         # plane under the hit (a flat face aligned with the grid); past an edge, or on a
         # staircased curved surface (no voxel face within 25 deg of its normal), the impulse
@@ -293,11 +287,7 @@ class SurfaceSimulator:
                     "texels": np.zeros(0, int), "j0_texel": np.zeros(0), "analytic": False}
         Dv, sav = sol.D, sol.sigma_a
         res = -(sav[cells] - sa0) * phi0[cells] * h**3
-        ijk = g.ijk[cells]
-        for axis, sign in ((0, -1), (0, 1), (1, -1), (1, 1), (2, -1), (2, 1)):
-            nb = ijk.copy()
-            nb[:, axis] += sign
-            j = idx[nb[:, 0], nb[:, 1], nb[:, 2]]
+        for j in g.neighbours(cells):
             ok = j >= 0
             i_, j_ = cells[ok], j[ok]
             Dij = 2 * Dv[i_] * Dv[j_] / (Dv[i_] + Dv[j_])
