@@ -59,9 +59,11 @@ def _model(size: int, kernel_size: int, n_faces: int):
             tpm *= 0.9
     else:  # pragma: no cover
         raise SystemExit(f"could not pack a {size}x{size} atlas")
+    from torchsss.fit import resolve_kernel_size
+
     mat = materials.get("marble")
     model = build_transfer(atlas, mat.sigma_a, mat.sigma_s_prime, float(mat.eta),
-                           kernel_size=kernel_size)
+                           kernel_size=resolve_kernel_size(atlas, kernel_size))
     # as after a fit: non-trivial residuals
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():
@@ -95,7 +97,7 @@ def bench(size: int, *, runs: int, threads: int, kernel_size: int, n_faces: int,
     model, atlas = _model(size, kernel_size, n_faces)
     t1 = time.perf_counter()
     row = {"texels": f"{size}x{size}", "valid_texels": int(atlas.mask.sum()),
-           "vertices": int(len(atlas.mesh_vertices)), "kernel_size": kernel_size,
+           "vertices": int(len(atlas.mesh_vertices)), "kernel_size": model.local.kernel_size,
            "threads": threads, "torch_threads": torch_threads,
            "image_px": f"{image_px}x{image_px}"}
     with tempfile.TemporaryDirectory() as d:
@@ -179,7 +181,8 @@ def main(argv=None) -> int:
                     help="torch threads (the Fresnel terms of the relight chain and --eager; "
                          "default: --threads)")
     ap.add_argument("--kernel-size", type=int, default=None,
-                    help="local kernel size k (default: the fit's, load_config().model)")
+                    help="local kernel size k (default: the fit's, load_config().model; 0 = "
+                         "automatic for the atlas's texel pitch)")
     ap.add_argument("--n-faces", type=int, default=2000, help="faces of the sphere mesh")
     ap.add_argument("--image-px", type=int, default=256,
                     help="camera image width = height [px] (default 256, as torchsss relight)")
@@ -190,7 +193,8 @@ def main(argv=None) -> int:
     k = args.kernel_size if args.kernel_size is not None else _default_kernel_size()
     rows = []
     for s in args.sizes:
-        print(f"[bench] {s}x{s}, k = {k}: building, exporting, timing ...", file=sys.stderr,
+        print(f"[bench] {s}x{s}, k = {k or 'auto'}: building, exporting, timing ...",
+              file=sys.stderr,
               flush=True)
         r = bench(s, runs=args.runs, threads=args.threads, kernel_size=k,
                   n_faces=args.n_faces, image_px=args.image_px,

@@ -50,6 +50,7 @@ from torchsss.fit.loop import (
     homogeneous_start,
     load_impulses,
     make_split,
+    resolve_kernel_size,
 )
 from torchsss.fit.objective import (
     data_loss,
@@ -99,4 +100,5 @@ __all__ = [
     "fit",
     "fit_dataset",
     "homogeneous_start",
+    "resolve_kernel_size",
 ]

@@ -44,6 +44,7 @@ from torchsss.model import HierarchicalTransfer, build_transfer
 
 __all__ = [
     "homogeneous_start",
+    "resolve_kernel_size",
     "ImpulseData",
     "FitResult",
     "load_impulses",
@@ -217,20 +218,24 @@ def _initial_coefficients(cfg: ModelConfig, channels: int):
     return torch.tensor(sa), torch.tensor(ssp), float(eta)
 
 
+def resolve_kernel_size(atlas, kernel_size: int) -> int:
+    """``model.kernel_size`` on ``atlas``: itself, or for 0 the automatic size for the atlas's
+    median texel pitch (:func:`torchsss.fit.config.auto_kernel_size`)."""
+    if kernel_size:
+        return int(kernel_size)
+    from torchsss.fit.config import auto_kernel_size
+    from torchsss.model import texel_geometry_from_atlas
+
+    return auto_kernel_size(float(texel_geometry_from_atlas(atlas)["area"].sqrt().median()))
+
+
 def build_model(atlas, config: FitConfig, channels: int) -> tuple[HierarchicalTransfer, dict]:
     """The model of ``config.model`` on ``atlas`` and the plain ``build`` dict describing it."""
     m = config.model
     sa, ssp, eta = _initial_coefficients(m, channels)
-    kernel_size = m.kernel_size
-    if kernel_size == 0:
-        from torchsss.fit.config import auto_kernel_size
-        from torchsss.model import texel_geometry_from_atlas
-
-        pitch = float(texel_geometry_from_atlas(atlas)["area"].sqrt().median())
-        kernel_size = auto_kernel_size(pitch)
     model = build_transfer(
         atlas, sa, ssp, eta,
-        kernel_size=kernel_size,
+        kernel_size=resolve_kernel_size(atlas, m.kernel_size),
         split_radius_mm=m.split_radius_mm or None,
         far_radius_mm=m.far_radius_mm or None,
         homogeneous=m.homogeneous,
