@@ -181,8 +181,10 @@ class TestData:
 class TestFit:
     def test_recovers_the_parameters_of_its_own_data(self):
         cfg = small_config(
-            model={"residuals": False},
-            optim={"steps": 150, "batch_size": 8, "lr": 0.05, "warmup_steps": 10},
+            # recovery itself: from the preset, on every training impulse, the last step
+            model={"residuals": False, "init": "material"},
+            optim={"steps": 150, "batch_size": 8, "lr": 0.05, "warmup_steps": 10,
+                   "select": "last"},
             eval_every=50, checkpoint_every=0,
             regularization={"maps_smoothness": 2.0},
             # every texel counts (the asinh form): on its own data the model must recover its
@@ -225,7 +227,8 @@ class TestFit:
             small_config(model={"init": "truth"})
 
     def test_resume_gives_the_uninterrupted_result(self, tmp_path):
-        cfg = small_config()
+        # select_every 3: the best model so far is in the checkpoint at the kill (step 4)
+        cfg = small_config(optim={"select_every": 3})
         truth, build = truth_model(cfg)
         data = synthetic_data(truth, list(range(0, truth.n_texels, 23)))
         a_path = tmp_path / "a.pt"
@@ -251,6 +254,56 @@ class TestFit:
         assert all(torch.equal(sa[k], sc[k]) for k in sa)
         assert ra.history == rc.history
         assert F.read_checkpoint(b_path)["digest"] == F.read_checkpoint(a_path)["digest"]
+
+
+class TestSelection:
+    def _data(self):
+        truth, _ = truth_model(small_config(model={"residuals": False}))
+        return truth, synthetic_data(truth, list(range(0, truth.n_texels, 5)), noise=1.0)
+
+    def test_returns_the_best_validation_model(self):
+        truth, data = self._data()
+        cfg = small_config(optim={"steps": 30, "select_every": 5, "init_steps": 20,
+                                  "batch_size": 8}, eval_every=0)
+        model, _ = F.build_model(plane_atlas(), cfg, 1)
+        res = F.fit(model, data, cfg, progress=False)
+        h = res.history
+        ids = {d: i for i, d in enumerate(data.ids)}
+        val = [ids[d] for d in h["validation_ids"]]
+        # validation hits are training hits, never held-out ones, and never trained on
+        assert set(val) <= set(res.train) and not set(val) & set(res.holdout)
+        assert not set(data.texel[val].tolist()) & set(data.texel[res.holdout].tolist())
+        assert h["validation_step"] == [0, 5, 10, 15, 20, 25, 30]
+        k = min(range(len(h["validation_rel_l2"])), key=h["validation_rel_l2"].__getitem__)
+        assert h["selected_step"] == h["validation_step"][k]
+        again = _m(F.evaluate(res.model, data, val)["rel_l2_observed"])
+        assert again == pytest.approx(h["validation_rel_l2"][k], rel=1e-6)
+
+    def test_falls_back_to_the_homogeneous_start(self):
+        """A training run that only hurts (a learning rate 100x too large) returns the
+        homogeneous start: the held-out error is that of one material, not of the wreck."""
+        truth, data = self._data()
+        over = {"optim": {"steps": 20, "select_every": 5, "init_steps": 40, "lr": 0.05,
+                          "lr_maps_scale": 100.0, "batch_size": 8, "warmup_steps": 0},
+                "eval_every": 0}
+        cfg = small_config(**over)
+        model, _ = F.build_model(plane_atlas(), cfg, 1)
+        res = F.fit(model, data, cfg, progress=False)
+        assert res.history["selected_step"] == 0
+        for m in (model.prior.log_sigma_a, model.prior.log_sigma_s_prime):
+            assert float(m.detach().std()) < 1e-6  # the homogeneous start itself
+        last = small_config(**F.merge_config(over, {"optim": {"select": "last"}}))
+        model_l, _ = F.build_model(plane_atlas(), last, 1)
+        res_l = F.fit(model_l, data, last, progress=False)
+        assert "selected_step" not in res_l.history
+        assert _m(res.holdout_eval["rel_l2_truth"]) < 0.5 * _m(res_l.holdout_eval["rel_l2_truth"])
+
+    def test_config(self):
+        assert F.load_config(None).optim.select == "validation"
+        with pytest.raises(F.FitConfigError, match=r"optim.select must be one of"):
+            small_config(optim={"select": "best"})
+        with pytest.raises(F.FitConfigError, match=r"optim.validation_fraction must lie in"):
+            small_config(optim={"validation_fraction": 0.0})
 
 
 class TestCheckpoint:
@@ -286,6 +339,31 @@ class TestCheckpoint:
         with pytest.raises(F.CheckpointError, match=r"must be a torchsss-transfer-checkpoint; "
                                                     r"got 'something-else'"):
             F.load_model(path)
+
+    @pytest.mark.parametrize("where", ["optimizer", "config", "history", "complete", "data",
+                                       "selection"])
+    def test_digest_covers_every_key(self, tmp_path, where):
+        """A change anywhere in the file, not only in the model tensors, is refused: --resume
+        reads the optimizer state, config and history back."""
+        _, path = self._fitted(tmp_path)
+        raw = torch.load(path, weights_only=True)
+        if where == "optimizer":
+            st = next(iter(raw["optimizer"]["state"].values()))
+            st["exp_avg"].view(-1)[0] += 1.0
+        elif where == "config":
+            raw["config"]["optim"]["lr"] = 0.5
+        elif where == "history":
+            raw["history"]["loss"][0] += 1.0
+        elif where == "complete":
+            raw["complete"] = not raw["complete"]
+        elif where == "data":
+            raw["data"]["root"] = "/elsewhere"
+        else:
+            assert raw["selection"] is not None
+            raw["selection"]["step"] += 1
+        torch.save(raw, path)
+        with pytest.raises(F.CheckpointError, match=r"was modified after it was written"):
+            F.read_checkpoint(path)
 
     def test_code_and_garbage_are_refused(self, tmp_path):
         p = tmp_path / "code.pt"

@@ -80,7 +80,9 @@ def _fit_config(s: DemoSettings, homogeneous: bool = False):
         "seed": s.seed, "eval_every": s.eval_every, "checkpoint_every": 0,
         "model": model,
         "optim": {"steps": s.baseline_steps if homogeneous else s.steps,
-                  "batch_size": s.batch_size, "warmup_steps": min(20, s.steps // 4)},
+                  "batch_size": s.batch_size, "warmup_steps": min(20, s.steps // 4),
+                  # the homogeneous start gets as many steps as the fit; validation every 1/8
+                  "init_steps": min(200, s.steps), "select_every": max(5, s.steps // 8)},
     })
 
 

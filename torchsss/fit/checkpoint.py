@@ -3,8 +3,11 @@
 Checkpoints are plain data (``torch.load(..., weights_only=True)``): a ``build`` dict of plain
 values (``build_description``), the model's ``state_dict`` (every tensor needed to rebuild it,
 including the pair pattern, texel geometry and neighbour table), optimizer state, history,
-split, config and a SHA-256 ``digest`` over build, step, split and model tensors that
-``read_checkpoint`` (and so ``load_model``) verifies. ``save_checkpoint`` writes atomically.
+split, config, the validation selection (``selection``: the best model so far, see
+``torchsss.fit.loop``) and a SHA-256 ``digest`` over everything else in the file (every key,
+tensors by dtype, shape and bytes), which ``read_checkpoint`` (and so ``load_model`` and
+``--resume``) verifies: a flipped byte anywhere, optimizer state and history included, is
+refused. ``save_checkpoint`` writes atomically.
 ``model_from_checkpoint`` rebuilds the ``HierarchicalTransfer`` from the dict alone.
 The held-out split of a checkpoint ``out`` lies next to it, at ``split_path(out)``
 (format ``SPLIT_FORMAT``).
@@ -16,7 +19,6 @@ Imports torch, ``torchsss.io.files``, ``torchsss.model`` and, of the fit room,
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 from pathlib import Path
 
@@ -47,7 +49,9 @@ __all__ = [
 ]
 
 CHECKPOINT_FORMAT = "torchsss-transfer-checkpoint"
-CHECKPOINT_VERSION = 2  # 2: the shared prior is stored once, as prior.* (was global_.prior.*)
+# 2: the shared prior is stored once, as prior.* (was global_.prior.*); 3: the digest covers every
+# key (optimizer, config, history, data, complete, selection), not only build/step/split/model
+CHECKPOINT_VERSION = 3
 SPLIT_FORMAT = "torchsss-fit-split"
 
 
@@ -127,20 +131,43 @@ def model_from_checkpoint(ckpt: dict) -> HierarchicalTransfer:
     return model
 
 
-def _digest(build: dict, step: int, split: dict, model_state: dict) -> str:
-    h = hashlib.sha256()
-    h.update(json.dumps({"build": build, "step": step, "split": split}, sort_keys=True).encode())
-    for k in sorted(model_state):
-        t = model_state[k].detach().cpu().contiguous()
-        h.update(f"{k}:{t.dtype}:{tuple(t.shape)}".encode())
+def _hash_value(h, v) -> None:
+    """Feed ``v`` (nested dicts, lists, tensors, plain scalars) into ``h`` canonically."""
+    if isinstance(v, torch.Tensor):
+        t = v.detach().cpu().contiguous()
+        h.update(f"T{t.dtype}:{tuple(t.shape)}:".encode())
         if t.numel():
             h.update(t.reshape(-1).view(torch.uint8).numpy().data)
+    elif isinstance(v, dict):
+        h.update(f"D{len(v)}:".encode())
+        for k in sorted(v, key=lambda x: (type(x).__name__, str(x))):
+            h.update(f"K{type(k).__name__}:{k!s}:".encode())
+            _hash_value(h, v[k])
+    elif isinstance(v, (list, tuple)):
+        h.update(f"L{len(v)}:".encode())
+        for x in v:
+            _hash_value(h, x)
+    elif v is None or isinstance(v, (bool, int, float, str)):
+        h.update(f"S{type(v).__name__}:{v!r};".encode())
+    else:
+        raise TypeError(f"cannot digest a {type(v).__name__}")
+
+
+def _digest(ckpt: dict) -> str:
+    """SHA-256 over every key of ``ckpt`` except ``digest``."""
+    h = hashlib.sha256()
+    _hash_value(h, {k: v for k, v in ckpt.items() if k != "digest"})
     return h.hexdigest()
 
 
 def save_checkpoint(path, model, build: dict, *, step: int, config: FitConfig | dict,
-                    optimizer=None, history=None, split=None, data=None, complete=False) -> None:
-    """Write a weights-only checkpoint atomically (see the module docstring for its keys)."""
+                    optimizer=None, history=None, split=None, data=None, complete=False,
+                    selection=None) -> None:
+    """Write a weights-only checkpoint atomically (see the module docstring for its keys).
+
+    ``selection``: ``None`` or ``{"step", "validation_rel_l2", "model"}`` (the best model so far
+    on the validation impulses, a state dict), stored so that a resumed fit selects the same.
+    """
     from torchsss import __version__
 
     state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
@@ -158,8 +185,9 @@ def save_checkpoint(path, model, build: dict, *, step: int, config: FitConfig | 
         "history": history or {},
         "split": split,
         "data": data or {},
-        "digest": _digest(build, int(step), split, state),
+        "selection": selection,
     }
+    ckpt["digest"] = _digest(ckpt)
     with atomic_write(path, "wb", suffix=".pt") as f:
         torch.save(ckpt, f)
 
@@ -187,7 +215,7 @@ def read_checkpoint(path, map_location="cpu") -> dict:
         if key not in ckpt:
             raise CheckpointError(f"{fn}(): {str(path)!r} must hold {key!r}; it is missing")
     try:
-        digest = _digest(ckpt["build"], int(ckpt["step"]), ckpt.get("split", {}), ckpt["model"])
+        digest = _digest(ckpt)
     except Exception as exc:
         raise CheckpointError(f"{fn}(): {str(path)!r} has malformed contents: {exc}") from None
     if digest != ckpt["digest"]:

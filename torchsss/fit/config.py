@@ -36,6 +36,7 @@ __all__ = [
 
 
 LOSS_FORMS = ("asinh", "energy", "both")
+SELECT_MODES = ("validation", "last")
 LOCAL_RADIUS_MM = 3.0  # the automatic local kernel reaches this far from the hit
 MAX_AUTO_KERNEL = 15
 
@@ -66,10 +67,11 @@ class ModelConfig:
     ``far_radius_mm = 0`` keeps every vertex pair beyond the split. ``residuals = false`` gives
     the physical model (maps and eta only); the per-part switches refine that. ``profile`` is
     the prior's radial profile: ``robin`` (the exact half-space diffusion solution; default),
-    ``dipole``, ``better-dipole``. ``init``: ``material`` (default) starts the fit from the
-    preset; ``homogeneous`` first fits the maps as one material for ``optim.init_steps`` steps
-    (``fit.homogeneous_start``). Not the default: on the model's own data it slows the maps'
-    recovery (tests/test_fit.py: 0.080 instead of < 0.03 after 150 steps).
+    ``dipole``, ``better-dipole``. ``init``: ``homogeneous`` (default) first fits the maps as
+    one material for ``optim.init_steps`` steps (``fit.homogeneous_start``), so the fit starts
+    from, and with ``optim.select = "validation"`` can fall back to, the best homogeneous model;
+    ``material`` starts from the preset (on the model's own data the maps then recover faster:
+    tests/test_fit.py, < 0.03 instead of 0.080 after 150 steps).
     """
 
     material: str = "marble"
@@ -91,12 +93,21 @@ class ModelConfig:
     footprint_samples: int = 4
     profile: str = "robin"
     learn_eta: bool = True
-    init: str = "material"
+    init: str = "homogeneous"
 
 
 @dataclass
 class OptimConfig:
-    """Adam with linear warm-up and cosine decay to ``lr * lr_final_fraction`` (``[optim]``)."""
+    """Adam with linear warm-up and cosine decay to ``lr * lr_final_fraction`` (``[optim]``).
+
+    ``select``: ``validation`` (default) sets aside ``validation_fraction`` of the training laser
+    positions (all channels of a hit together, never the reported held-out ones), scores the
+    model on them (relative L2 against the observation, the held-out metric) at the start
+    (after the homogeneous start) and every ``select_every`` steps, and returns the best of
+    these models (early stopping): learned freedom that does not predict unseen hits better
+    than the start is not kept. ``last`` trains on every training impulse and returns the last
+    step's model. Homogeneous models are never selected (nothing to choose).
+    """
 
     steps: int = 400
     batch_size: int = 16
@@ -105,6 +116,9 @@ class OptimConfig:
     lr_final_fraction: float = 0.05
     warmup_steps: int = 50
     init_steps: int = 200
+    select: str = "validation"
+    validation_fraction: float = 0.2
+    select_every: int = 25
 
 
 @dataclass
@@ -266,6 +280,12 @@ def _validate(cfg: FitConfig, source: str) -> None:
         bad("optim.init_steps", "be >= 0 (0 = no homogeneous start)", o.init_steps)
     if o.warmup_steps < 0:
         bad("optim.warmup_steps", "be >= 0", o.warmup_steps)
+    if o.select not in SELECT_MODES:
+        bad("optim.select", f"be one of {list(SELECT_MODES)}", o.select)
+    if not 0 < o.validation_fraction < 1:
+        bad("optim.validation_fraction", "lie in (0, 1)", o.validation_fraction)
+    if o.select_every < 1:
+        bad("optim.select_every", "be >= 1", o.select_every)
     if cfg.loss.form not in LOSS_FORMS:
         bad("loss.form", f"be one of {list(LOSS_FORMS)}", cfg.loss.form)
     if not cfg.loss.model_error_floor > 0:

@@ -44,6 +44,7 @@ from torchsss.model import HierarchicalTransfer, build_transfer
 
 __all__ = [
     "homogeneous_start",
+    "validation_split",
     "resolve_kernel_size",
     "ImpulseData",
     "FitResult",
@@ -196,6 +197,18 @@ def make_split(data: ImpulseData, fraction: float, seed: int) -> tuple[list[int]
     if not train:
         raise TorchSSSValueError("make_split(): the data must hold at least 2 laser positions")
     return sorted(train), sorted(hold)
+
+
+def validation_split(data: ImpulseData, train, fraction: float, seed: int
+                     ) -> tuple[list[int], list[int]]:
+    """Split the training impulses ``train`` (indices into ``data``) into ``(fit, validation)``
+    by laser position, as ``make_split`` does (all channels of a hit together), with a seed of
+    its own; ``validation`` is empty when ``train`` holds fewer than 4 laser positions."""
+    train = list(train)
+    if len(set(data.texel[train].tolist())) < 4:
+        return train, []
+    a, b = make_split(data.subset(train), fraction, int(seed) + 15_485_863)
+    return [train[i] for i in a], [train[i] for i in b]
 
 
 def _initial_coefficients(cfg: ModelConfig, channels: int):
@@ -381,6 +394,13 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
         resume_from: a checkpoint dict (``read_checkpoint``) to continue from.
         callback: ``callback(step, model, history)`` after every step (``step`` = steps done).
 
+    With ``optim.select = "validation"`` (default, not for homogeneous models) a fraction of
+    the training laser positions (``validation_split``) is not trained on but scores the model
+    at the start and every ``optim.select_every`` steps; the best-scoring model is kept (in the
+    checkpoint too, so a resumed fit selects the same) and returned. The history then also
+    holds ``validation_step``, ``validation_rel_l2``, ``selected_step`` (0 = the starting model,
+    i.e. the homogeneous start by default) and ``validation_ids``.
+
     Returns:
         ``FitResult`` with the fitted model (on the fit's device), the history (``step``,
         ``loss``, ``data_loss``, ``lr``, ``eval_step``, ``holdout_rel_l2`` observed and
@@ -408,6 +428,11 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
     opt = _optimizer(model, cfg)
     history = {"step": [], "loss": [], "data_loss": [], "lr": [], "eval_step": [],
                "holdout_rel_l2": [], "holdout_truth_rel_l2": []}
+    # the training impulses proper and, when selecting, the validation ones
+    fit_idx, val_idx = list(train), []
+    if cfg.optim.select == "validation" and not model.prior.homogeneous:
+        fit_idx, val_idx = validation_split(data, train, cfg.optim.validation_fraction, cfg.seed)
+    best = None  # {"step", "validation_rel_l2", "model"}: the best model on val_idx so far
     start = 0
     if resume_from is not None:
         model.load_state_dict(resume_from["model"])
@@ -415,9 +440,15 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
             opt.load_state_dict(resume_from["optimizer"])
         history = resume_from.get("history") or history
         start = int(resume_from["step"])
+        best = resume_from.get("selection")
     if (start == 0 and cfg.model.init == "homogeneous" and cfg.optim.init_steps
             and not model.prior.homogeneous):
-        history["init_loss"] = homogeneous_start(model, data, train, cfg, cfg.optim.init_steps)
+        history["init_loss"] = homogeneous_start(model, data, fit_idx, cfg,
+                                                 cfg.optim.init_steps)
+    if val_idx:
+        history["validation_ids"] = [data.ids[i] for i in val_idx]
+        history.setdefault("validation_step", [])
+        history.setdefault("validation_rel_l2", [])
     edges = neighbour_edges(model)
     with torch.no_grad():
         init_log = None
@@ -425,14 +456,27 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
             m0 = cfg.model
             sa, ssp, _ = _initial_coefficients(m0, model.channels)
             init_log = (sa.log().to(dev)[:, None], ssp.log().to(dev)[:, None])
-    train_t = torch.as_tensor(train, dtype=torch.long)
+    train_t = torch.as_tensor(fit_idx, dtype=torch.long)
     o = cfg.optim
     t0 = time.perf_counter()
 
     def save(step, complete=False):
         if out is not None:
             save_checkpoint(out, model, build, step=step, config=cfg, optimizer=opt,
-                            history=history, split=split, data=data_info, complete=complete)
+                            history=history, split=split, data=data_info, complete=complete,
+                            selection=best)
+
+    def validate(step):
+        """Score the model on the validation impulses; keep it if it is the best so far."""
+        nonlocal best
+        model.eval()
+        v = _mean(evaluate(model, data, val_idx)["rel_l2_observed"])
+        model.train()
+        history["validation_step"].append(step)
+        history["validation_rel_l2"].append(v)
+        if best is None or v < best["validation_rel_l2"]:
+            best = {"step": step, "validation_rel_l2": v,
+                    "model": {k: t.detach().cpu().clone() for k, t in model.state_dict().items()}}
 
     def held_out():
         ev = evaluate(model, data, holdout)
@@ -445,11 +489,13 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
 
         bar = tqdm(total=o.steps, initial=start, file=sys.stderr, desc="fit", dynamic_ncols=True)
     model.train()
+    if val_idx and start == 0:
+        validate(0)
     for step in range(start, o.steps):
         f = _lr_factor(step, o)
         for gr in opt.param_groups:
             gr["lr"] = o.lr * gr["scale"] * f
-        sel = train_t[_batch(step, len(train), o.batch_size, cfg.seed)]
+        sel = train_t[_batch(step, len(train_t), o.batch_size, cfg.seed)]
         texel, channel = data.texel[sel].to(dev), data.channel[sel].to(dev)
         obs = data.response[sel].to(dev)
         sig = data.sigma[sel].to(dev)
@@ -467,6 +513,8 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
         history["loss"].append(float(loss.detach()))
         history["data_loss"].append(float(dl.detach()))
         history["lr"].append(o.lr * f)
+        if val_idx and (done % o.select_every == 0 or done == o.steps):
+            validate(done)
         if cfg.eval_every and holdout and (done % cfg.eval_every == 0 or done == o.steps):
             h_obs, h_truth = held_out()
             history["eval_step"].append(done)
@@ -484,6 +532,10 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
             callback(done, model, history)
     if bar is not None:
         bar.close()
+    if best is not None:
+        history["selected_step"] = int(best["step"])
+        if best["step"] != o.steps:
+            model.load_state_dict(best["model"])
     model.eval()
     save(o.steps, complete=True)
     ev = evaluate(model, data, holdout)
