@@ -14,6 +14,11 @@ exists), the recovered-map correlations with the truth and the fit time:
 4. the oracle (simulated data only): the prior with the TRUE maps and eta, not fitted, which says
    what the profile allows.
 
+For simulated data it also relights each model with two broad lights, a point light above the
+object and a projector casting 6 stripes on it, and prints the relative L2 error of the exitance
+texture against the ground-truth simulator fed the same entering flux (computed with the true
+eta, so the figure is the transport's error, not the entry Fresnel term's).
+
 Targets (issue 12): full <= 5 % held-out error over the face and <= 10 % beyond 2 mm, >= 3x
 below the homogeneous model, full < prior < homogeneous, and the full fit under 5 minutes on 2
 CPU cores.
@@ -59,6 +64,58 @@ def edge_distance_mm(model, atlas, texels):
     return out
 
 
+def broad_lights(atlas) -> dict:
+    """The two broad relight lights: a point light above, a projector casting 6 stripes."""
+    from torchsss import render as R
+
+    c, _ = R.atlas_bounds(atlas)
+    point = R.PointLight(tuple(float(v) for v in R.default_light_position(
+        atlas, azimuth_deg=-40.0, elevation_deg=60.0, distance=2.0)), 1.0)
+    ppos = R.default_light_position(atlas, azimuth_deg=30.0, elevation_deg=70.0, distance=2.5)
+    stripes = R.ProjectedPattern(tuple(float(v) for v in ppos), tuple(float(v) for v in c),
+                                 R.make_pattern("stripes:6"), 1.0, fov_deg=30.0)
+    return {"point": point, "stripes": stripes}
+
+
+def relight_truth(ds) -> dict | None:
+    """``{light: (E, truth exitance)}`` per broad light, ``(C, H, W)`` numpy, or ``None`` for data
+    that are not simulated."""
+    import numpy as np
+
+    from torchsss import render as R
+    from torchsss.simulate import ground_truth
+
+    eta = ds.manifest.get("eta")
+    if eta is None or not (Path(ds.root) / "simulation.json").is_file():
+        return None
+    sim = ground_truth(ds.root)
+    C = len(ds.wavelengths_nm)
+    out = {}
+    for name, light in broad_lights(ds.atlas).items():
+        E = R.entering_flux(R.illuminate(ds.atlas, light, C), ds.atlas.area_mm2, float(eta))
+        out[name] = (E.astype(np.float32), np.asarray(sim.response(E), np.float32))
+    return out
+
+
+def relight_errors(model, ds, truth: dict | None) -> dict | None:
+    """Relative L2 error of the model's exitance texture per broad light (valid texels)."""
+    import numpy as np
+    import torch
+
+    from torchsss import render as R
+
+    if not truth:
+        return None
+    out = {}
+    for name, (E, ex_true) in truth.items():
+        with torch.no_grad():
+            dt = model.prior.log_sigma_a.dtype
+            dev = model.prior.log_sigma_a.device
+            ex = model(torch.as_tensor(E[None], dtype=dt, device=dev))[0].float().cpu().numpy()
+        out[name] = R.rel_l2(ex, ex_true, np.asarray(ds.atlas.mask, bool))
+    return out
+
+
 def _summary(name, model, res_eval, seconds, build_s, steps, n_train, n_hold, interior=None):
     def mean(v):
         return sum(v) / len(v) if v else None
@@ -92,7 +149,7 @@ def _summary(name, model, res_eval, seconds, build_s, steps, n_train, n_hold, in
     }
 
 
-def run_one(name, ds, cfg, progress):
+def run_one(name, ds, cfg, progress, relit=None):
     import torch
 
     from torchsss.fit import build_model, evaluate, fit, load_impulses, make_split
@@ -114,11 +171,15 @@ def run_one(name, ds, cfg, progress):
             model.prior.log_sigma_a.copy_(truth["sigma_a"].log())
             model.prior.log_sigma_s_prime.copy_(truth["sigma_s_prime"].log())
             model.prior.log_eta_minus_1.fill_(float(torch.log(torch.tensor(truth["eta"] - 1.0))))
-        return _summary(name, model, evaluate(model, data, hold), 0.0, build_s, 0, len(train),
-                        len(hold), interior), None, data
+        out = _summary(name, model, evaluate(model, data, hold), 0.0, build_s, 0, len(train),
+                       len(hold), interior)
+        out["relight_rel_l2"] = relight_errors(model, ds, relit)
+        return out, None, data
     res = fit(model, data, cfg, train=train, holdout=hold, build=build, progress=progress)
     out = _summary(name, model, evaluate(model, data, hold), res.seconds, build_s, res.steps,
                    len(train), len(hold), interior)
+    out["relight_rel_l2"] = relight_errors(model, ds, relit)
+    out["selected_step"] = res.history.get("selected_step")
     if truth is not None and not model.prior.homogeneous:
         vis = data.mask.any(0)
         out["maps_observed_texels"] = map_correlations(model, truth, vis)
@@ -167,13 +228,18 @@ def main(argv=None) -> int:
     from torchsss.fit.report import truth_maps
 
     has_maps = truth_maps(ds) is not None and ds.manifest.get("eta") is not None
+    t0 = time.perf_counter()
+    relit = relight_truth(ds)
+    if relit:
+        print(f"relight truth (2 broad lights) in {time.perf_counter() - t0:.0f} s",
+              file=sys.stderr)
     for name, over in runs.items():
         if args.only and name not in args.only:
             continue
         if name == "oracle" and not has_maps:
             continue
         cfg = load_config(overrides=merge_config(base.to_dict(), over))
-        results[name], res, data = run_one(name, ds, cfg, args.progress)
+        results[name], res, data = run_one(name, ds, cfg, args.progress, relit)
         if name == "full" and args.report:
             from torchsss.fit.report import write_report
 
@@ -195,6 +261,8 @@ def main(argv=None) -> int:
             "full_3x_below_homogeneous": 3 * f[key] <= h[key],
             "full_fit_under_5_min": f["fit_seconds"] + f["build_seconds"] < 300,
         }
+        if f.get("relight_rel_l2"):
+            summary["targets"]["full_relight_le_5pct"] = max(f["relight_rel_l2"].values()) <= 0.05
         if "prior" in results:
             p = results["prior"][key]
             summary["targets"]["prior_between"] = f[key] <= p <= h[key]
@@ -205,7 +273,12 @@ def main(argv=None) -> int:
     print(f"data {root}: {len(ds)} impulses, texture {ds.texture_size[0]}x{ds.texture_size[1]}")
     label = f"held-out rel L2 ({ref})"
     print(f"{'model':12s} {label:>27s} {'max':>7s} {'>= 2 mm':>8s} {'interior':>9s} "
-          f"{'int. >=2mm':>10s} {'vs observed':>12s} {'eta':>6s} {'fit s':>7s}")
+          f"{'int. >=2mm':>10s} {'vs observed':>12s} {'eta':>6s} {'fit s':>7s} "
+          f"{'relight point/stripes':>22s} {'selected':>8s}")
+
+    def relit_s(r):
+        e = r.get("relight_rel_l2")
+        return " / ".join(f"{v:.4f}" for v in e.values()) if e else "-"
 
     def fmt(v, w):
         return f"{v:{w}.4f}" if v is not None else f"{'-':>{w}s}"
@@ -215,7 +288,8 @@ def main(argv=None) -> int:
               f"{fmt(r['holdout_rel_l2_truth_interior'], 9)} "
               f"{fmt(r['holdout_rel_l2_truth_far_interior'], 10)} "
               f"{r['holdout_rel_l2_observed']:12.4f} {r['eta']:6.3f} "
-              f"{r['fit_seconds'] + r['build_seconds']:7.1f}")
+              f"{r['fit_seconds'] + r['build_seconds']:7.1f} {relit_s(r):>22s} "
+              f"{'-' if r.get('selected_step') is None else r['selected_step']:>8}")
     if results:
         n_int = next(iter(results.values()))["n_holdout_interior"]
         n_all = next(iter(results.values()))["n_holdout"]
