@@ -52,11 +52,16 @@ def _parse_faults(spec: str) -> dict:
 
 
 EXAMPLE_PLAN = """
+# A small example: 2 angles x (3 dark frames + 3 wavelengths x 2 points x 3 exposures) = 42
+# frames, up to 52 MB at 640x480 (about 15 MB with zip). `rig capture --dry-run` prints the count,
+# duration and size of any plan. To scale it up, raise angle_count (e.g. 36) and the grids' counts
+# (e.g. grid_x = [512, 3584, 8] and grid_y = [512, 3584, 8], 64 points): frames = angles x
+# (darks + wavelengths x points x exposures), so 36 x (3 + 3 x 64 x 3) = 20,844 frames (25 GB).
 [plan]
-angle_count = 4
+angle_count = 2
 wavelengths_nm = [635, 532, 476]
-grid_x = [512, 3584, 8]
-grid_y = [512, 3584, 8]
+grid_x = [1024, 3072, 2]
+grid_y = [2048, 2048, 1]
 exposures_ms = [1.0, 8.0, 64.0]
 power_mw = 5.0
 dark_frames = true
@@ -115,12 +120,18 @@ def cmd_capture(args) -> int:
         return 0
     if args.out is None:
         raise RigValueError("--out SESSION is needed (except with --dry-run)")
-    session = Session(args.out, cfg, resume=args.resume, progress=not args.no_progress)
+    if args.no_read and not args.resume:
+        raise RigValueError("--no-read applies to --resume only")
+    session = Session(args.out, cfg, resume=args.resume, progress=not args.no_progress,
+                      read_back=not args.no_read)
     summary = session.run()
+    recovered = summary["resent"] + summary["faults"]
     print(f"rig capture: {summary['captured']} frames captured "
-          f"({summary['done_before']} were already done) in {summary['elapsed_s']:.1f} s, "
-          f"{summary['fps']:.1f} fps; {summary['faults']} faults recovered, "
-          f"{summary['pauses']} pauses")
+          f"({summary['done_before']} were already done"
+          + (f", {summary['retaken']} retaken" if summary["retaken"] else "")
+          + f") in {summary['elapsed_s']:.1f} s, {summary['fps']:.1f} fps; {recovered} faults "
+          f"recovered ({summary['resent']} by resending a command, {summary['faults']} by "
+          f"reconnecting; each in events.jsonl), {summary['pauses']} pauses")
     return 0
 
 
@@ -147,15 +158,17 @@ def _devices(args, *, turntable: bool = True):
 
 def cmd_status(args) -> int:
     proj, tt = _devices(args)
-    try:  # read-only: VER, STATUS, VER, POS? (no laser-off on exit; the watchdog guards it)
+    try:  # read-only: VER, STATUS, VER, SPR?, POS? (no laser-off on exit; the watchdog guards it)
         ver = proj.identify()  # a latched watchdog warning stays visible
         st = proj.status()
         tver = tt.connect()
+        device_spr = tt.device_steps_per_rev()
         steps, busy = tt.position_steps()
         out = {"projector": {"version": ver, **st.__dict__},
                "turntable": {"version": tver, "steps": steps,
                              "angle_deg": tt.steps_to_deg(steps), "busy": busy,
-                             "homed": bool(tt.homed), "steps_per_rev": tt.steps_per_rev}}
+                             "homed": bool(tt.homed), "steps_per_rev": tt.steps_per_rev,
+                             "device_steps_per_rev": device_spr}}
     finally:
         proj.close(make_safe=False)
         tt.close()
@@ -169,9 +182,13 @@ def cmd_status(args) -> int:
               f"{'open' if p['shutter_open'] else 'closed'}, galvo ({p['x']}, {p['y']}), "
               f"watchdog {p['watchdog_ms']} ms, e-stop {'LATCHED' if p['estop'] else 'clear'}, "
               f"warning {p['warn']}")
+        spr, dev = t["steps_per_rev"], t["device_steps_per_rev"]
         print(f"turntable  {t['version']}: {t['angle_deg']:.3f} deg ({t['steps']} of "
-              f"{t['steps_per_rev']} steps), {'busy' if t['busy'] else 'idle'}, "
-              f"{'homed' if t['homed'] else 'NOT homed'}")
+              f"{spr} steps), {'busy' if t['busy'] else 'idle'}, "
+              f"{'homed' if t['homed'] else 'NOT homed'}"
+              + ("" if dev in (None, spr) else f"; MISMATCH: the device reports {dev} steps per "
+                 f"revolution, rig.toml says {spr} (angles above are wrong; rig capture refuses)")
+              + ("; steps per revolution not reported by the device" if dev is None else ""))
     return 0
 
 
@@ -277,7 +294,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", required=True, help="rig.toml")
     p.add_argument("--out", help="session folder")
     p.add_argument("--dry-run", action="store_true", help="print the plan, frame count, duration")
-    p.add_argument("--resume", action="store_true", help="continue an existing session")
+    p.add_argument("--resume", action="store_true", help="continue an existing session; frames "
+                   "whose file is missing or fails its checksum are taken again")
+    p.add_argument("--no-read", action="store_true", help="with --resume: check only that each "
+                   "finished frame's file exists (do not read every frame back)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_capture)
 

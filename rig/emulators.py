@@ -454,6 +454,8 @@ class TurntableEmulator(SerialEmulator):
         self.busy = False
         self.homing = False
         self.homed = False
+        #: Answer ``SPR?`` (False: refuse it ``BADCMD``, as a device that cannot report it).
+        self.report_spr = True
         self._last_tick = time.monotonic()
         self._publish()
 
@@ -494,6 +496,8 @@ class TurntableEmulator(SerialEmulator):
             pass
         elif op == "POS?" and not args:
             data = str(self.steps())
+        elif op == "SPR?" and not args and self.report_spr:
+            data = str(self.spr)
         elif op == "HOME" and not args:
             self.target, self.busy, self.homing = 0.0, True, True
         elif op == "MOVE" and len(args) == 2 and args[0] in ("ABS", "REL"):

@@ -139,6 +139,11 @@ class LineClient:
         retries: how many times a command is sent again after a timeout, a bad reply or a
             transient refusal (so at most ``1 + retries`` sends).
         retry_delay_s: pause before resending after a transient refusal.
+
+    Attributes:
+        on_recovered: ``None`` or a callable ``(device, text, problems)``, called when a command
+            got its reply only after resending (``problems``: why each earlier try failed, e.g.
+            ``["timeout"]``); a session counts and logs these recoveries.
     """
 
     def __init__(self, transport: Transport, *, device: str, timeout_s: float = 0.5,
@@ -150,6 +155,7 @@ class LineClient:
         self.retry_delay_s = float(retry_delay_s)
         self._next_id = SYNC_ID
         self.stats = {"commands": 0, "retries": 0}
+        self.on_recovered = None
 
     def resync(self) -> None:
         """Make the next command use the sync id (after the link was reopened)."""
@@ -188,6 +194,8 @@ class LineClient:
                 raise DeviceDisconnected(f"link lost ({exc})", device=self.device, command=cmd,
                                          received=received) from exc
             if isinstance(problem, Reply):
+                if problems and self.on_recovered is not None:
+                    self.on_recovered(self.device, text, list(problems))
                 return problem
             problems.append(problem)
         tried = f"no usable reply after {retries + 1} tries ({', '.join(problems)})"

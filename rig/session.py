@@ -35,11 +35,11 @@ import sys
 import threading
 import time
 import uuid
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from torchsss.io.files import fsync_path, write_text
+from torchsss.io.files import atomic_write, fsync_path, write_text
 
 from . import frames as frameio
 from ._runfile import RunFile, find_capture
@@ -63,6 +63,84 @@ class SessionError(RigError):
 
 class ManifestError(SessionError):
     """A manifest that does not match its plan (a duplicate or out-of-range frame)."""
+
+
+class DeviceLostError(SessionError, DeviceError):
+    """The session gave up after ``max_consecutive_failures`` device failures in a row (a device
+    error: the CLI exits 1). The message says what is known about the laser."""
+
+
+def read_session_meta(folder) -> dict:
+    """``folder/session.json`` as a dict, checked; a one-line :class:`SessionError` when it is
+    missing, truncated or not a session's."""
+    path = Path(folder) / "session.json"
+    try:
+        meta = json.loads(path.read_bytes())
+    except FileNotFoundError:
+        raise SessionError(f"{folder} holds no session (no {path.name})") from None
+    except IsADirectoryError:
+        raise SessionError(f"{path} is a folder, not a session file") from None
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
+        raise SessionError(f"{path} is damaged (truncated or not JSON: {exc}); it is written "
+                           "once, when the session starts: restore it from a backup (the "
+                           "frames and manifest.jsonl are untouched)") from None
+    if not isinstance(meta, dict) or meta.get("format") != SESSION_FORMAT:
+        raise SessionError(f"{path}: not a {SESSION_FORMAT} session")
+    for key, kind in (("session_id", str), ("frames", int), ("plan_identity", str)):
+        v = meta.get(key)
+        if not isinstance(v, kind) or isinstance(v, bool) or (kind is int and v < 0):
+            raise SessionError(f"{path}: {key} must be a {'count' if kind is int else 'string'}; "
+                               f"got {v!r}")
+    return meta
+
+
+def _manifest_line(folder: Path, n_frames: int, line_no: int, line: bytes) -> dict:
+    """Parse manifest line ``line_no`` (1-based); :class:`ManifestError` naming the line when it
+    is not a frame record or its ``file`` is not a relative path inside the session folder (the
+    file is never opened then)."""
+    where = f"{folder / 'manifest.jsonl'} line {line_no}"
+    try:
+        rec = json.loads(line)
+    except ValueError as exc:
+        raise ManifestError(f"{where}: not a JSON record ({exc})") from None
+    i = rec.get("i") if isinstance(rec, dict) else None
+    if not isinstance(i, int) or isinstance(i, bool) or not 0 <= i < n_frames:
+        raise ManifestError(f"{where}: i must be a frame index in [0, {n_frames}); got {i!r}")
+    rel = rec.get("file")
+    if not isinstance(rel, str) or not rel:
+        raise ManifestError(f"{where}: file must be a relative path; got {rel!r}")
+    pp = PurePosixPath(rel)
+    if pp.is_absolute() or "\\" in rel or ".." in pp.parts or (len(rel) > 1 and rel[1] == ":"):
+        raise ManifestError(f"{where}: file must be a relative path inside the session folder; "
+                            f"got {rel!r}")
+    try:
+        inside = os.path.realpath(folder / rel).startswith(os.path.realpath(folder) + os.sep)
+    except (OSError, ValueError):
+        inside = False
+    if not inside:
+        raise ManifestError(f"{where}: file must point inside the session folder; got {rel!r} "
+                            "(resolves outside)")
+    return rec
+
+
+def _check_frame(folder: Path, rec: dict, *, read: bool = True) -> str | None:
+    """Why the frame of manifest record ``rec`` is not good (``None`` when it is): its file is
+    not where the plan puts it, is missing, unreadable, or fails its checksum."""
+    want = _frame_relpath(rec["i"])
+    if rec["file"] != want:
+        return f"listed as {rec['file']!r}, not {want!r}"
+    path = folder / want
+    if not read:
+        return None if path.is_file() else "file missing"
+    if not path.exists():
+        return "file missing"
+    try:
+        _, hdr = frameio.read_frame(path)
+    except (frameio.FrameFileError, OSError) as exc:
+        return str(exc)
+    if hdr.get("frame_index") != rec["i"] or hdr.get("pixels_crc32") != rec.get("crc32"):
+        return "header does not match the manifest (frame index or checksum)"
+    return None
 
 
 # -- manifest --
@@ -105,12 +183,16 @@ class Manifest:
     @staticmethod
     def indices(raw: bytes) -> np.ndarray:
         out = []
-        for line in raw.split(b"\n"):
+        for n, line in enumerate(raw.split(b"\n"), 1):
             if not line:
                 continue
             if not line.startswith(b'{"i":'):
-                raise ManifestError(f"manifest line does not start with {{\"i\": {line[:40]!r}")
-            out.append(int(line[5:line.index(b",")]))
+                raise ManifestError(f"manifest line {n} does not start with {{\"i\": "
+                                    f"{line[:40]!r}")
+            try:
+                out.append(int(line[5:line.index(b",")]))
+            except ValueError:
+                raise ManifestError(f"manifest line {n}: no frame index: {line[:40]!r}") from None
         return np.asarray(out, dtype=np.int64)
 
     @staticmethod
@@ -356,12 +438,16 @@ class Session:
         folder: the session folder (created, or resumed with ``resume=True``).
         config: the checked configuration.
         resume: continue an existing session; without it an existing session is an error.
+            Frames listed in the manifest whose file is missing or fails its checksum are taken
+            again (their lines are dropped first).
+        read_back: with ``resume``, read back every listed frame and check its checksum (False:
+            only check that each file exists).
         rig: devices to use (default: built from ``config`` with :meth:`Rig.from_config`).
         stream: where the progress bar and operator messages go.
     """
 
     def __init__(self, folder, config: RigConfig, *, resume: bool = False, rig: Rig | None = None,
-                 stream=sys.stderr, progress: bool = True):
+                 stream=sys.stderr, progress: bool = True, read_back: bool = True):
         self.folder = Path(folder)
         self.cfg = config
         self.plan = Plan(config.plan)
@@ -370,6 +456,7 @@ class Session:
         self._own_rig = rig is None
         self.stream = stream
         self.show_progress = progress
+        self.read_back = read_back
         self.manifest = Manifest(self.folder / "manifest.jsonl", len(self.plan),
                                  fsync=config.session.fsync)
         # Hooks (tests replace them to simulate a full disk).
@@ -377,7 +464,13 @@ class Session:
         self.write_frame = frameio.write_frame
         self.done: np.ndarray | None = None
         self.failures = 0
-        self.stats = {"captured": 0, "faults": 0, "pauses": 0, "recoveries": 0}
+        #: ``faults``: device failures recovered by reconnecting (``recoveries``: reconnects);
+        #: ``resent``: commands answered only after resending (lost, garbled, late replies).
+        self.stats = {"captured": 0, "faults": 0, "pauses": 0, "recoveries": 0, "resent": 0,
+                      "retaken": 0}
+        #: Whether the laser is known off: EMIT OFF acknowledged, no EMIT ON sent since.
+        self._laser_off_confirmed = False
+        self._spr_checked = False
         self._connected = False
         self._angle_at: int | None = None
         self._lock_fd = -1
@@ -413,23 +506,53 @@ class Session:
     def _identity(self) -> str:
         return hashlib.sha256(self.cfg.plan_identity().encode()).hexdigest()
 
+    def _lock(self) -> None:
+        f = self.folder
+        self._lock_fd = os.open(f / "session.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(self._lock_fd)
+            self._lock_fd = -1
+            raise SessionError(f"another rig capture is writing {f}") from None
+
+    def _no_frame_taken(self) -> bool:
+        try:
+            return b"\n" not in self.manifest.path.read_bytes()
+        except FileNotFoundError:
+            return True
+
     def _prepare(self) -> None:
+        try:
+            self._prepare_folder()
+        except BaseException:
+            self._release()
+            raise
+
+    def _prepare_folder(self) -> None:
         f = self.folder
         meta_path = f / "session.json"
+        restart = False
         if meta_path.exists():
-            if not self.resume:
-                raise SessionError(f"{f} already holds a session; pass --resume to continue it")
-            meta = json.loads(meta_path.read_text())
-            if meta.get("format") != SESSION_FORMAT:
-                raise SessionError(f"{meta_path}: not a {SESSION_FORMAT} session")
-            if meta.get("plan_identity") != self._identity():
-                raise SessionError(f"the plan in {self.cfg.path or 'the configuration'} differs "
-                                   f"from the one {f} was started with (see {f}/rig.toml)")
-            self.session_id = meta["session_id"]
-        else:
+            self._lock()
+            # A session that holds no frame yet (say, refused at its first connect for a
+            # turntable steps_per_rev mismatch) starts afresh with this configuration, with or
+            # without --resume: nothing is lost.
+            restart = self._no_frame_taken()
+            if not restart:
+                meta = read_session_meta(f)
+                if not self.resume:
+                    raise SessionError(f"{f} already holds a session; pass --resume to continue "
+                                       "it")
+                if meta.get("plan_identity") != self._identity():
+                    raise SessionError(f"the plan in {self.cfg.path or 'the configuration'} "
+                                       f"differs from the one {f} was started with (see "
+                                       f"{f}/rig.toml)")
+                self.session_id = meta["session_id"]
+        if restart or not meta_path.exists():
             if f.exists() and not f.is_dir():
                 raise SessionError(f"{f} is a file, not a session folder")
-            if f.exists():
+            if f.exists() and not restart:
                 left = [p.name for p in f.iterdir()
                         if p.name not in _PRE_SESSION
                         and not p.name.startswith((".rig.toml.", ".session.json."))]
@@ -460,20 +583,55 @@ class Session:
                     "frame_channels": ["Y"], "units": "counts (linear)",
                     "manifest": "manifest.jsonl", "frames_per_dir": FRAMES_PER_DIR}
             write_text(meta_path, json.dumps(meta, indent=2) + "\n")
-        self._lock_fd = os.open(f / "session.lock", os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(self._lock_fd)
-            self._lock_fd = -1
-            raise SessionError(f"another rig capture is writing {f}") from None
+        if self._lock_fd < 0:
+            self._lock()
         tmp = f / "tmp"
         if tmp.exists():
             shutil.rmtree(tmp)  # half-written frames of a killed run
         tmp.mkdir()
         self.done = self.manifest.load()
-        self.manifest.open()
         self._events = open(f / "events.jsonl", "a", encoding="utf-8")
+        if restart:
+            self._log("restart", reason="the session held no frame yet", session_id=self.session_id)
+        if self.resume and self.done.any():
+            self._check_taken()
+        self.manifest.open()
+
+    def _check_taken(self) -> None:
+        """Resume: drop the manifest lines of frames whose file is missing, is not where the
+        plan puts it, or fails its checksum, so that they are taken again."""
+        f = self.folder
+        raw = self.manifest.path.read_bytes()
+        lines = raw.split(b"\n")[:-1]  # load() left whole lines only
+        if self.read_back:
+            self._say(f"rig capture: checking the {len(lines)} frames already taken "
+                      "(--no-read skips reading them back)")
+        bad: dict[int, str] = {}
+        for n, line in enumerate(lines, 1):
+            try:
+                rec = _manifest_line(f, len(self.plan), n, line)
+            except ManifestError as exc:
+                bad[n] = str(exc)
+                continue
+            why = _check_frame(f, rec, read=self.read_back)
+            if why is not None:
+                bad[n] = f"frame {rec['i']}: {why}"
+        if not bad:
+            return
+        keep = [line + b"\n" for n, line in enumerate(lines, 1) if n not in bad]
+        idx = Manifest.indices(b"".join(keep))
+        with atomic_write(self.manifest.path, "wb", tmp_dir=f / "tmp",
+                          fsync=self.cfg.session.fsync) as out:
+            out.write(b"".join(keep))
+        self.done[:] = False
+        self.done[idx] = True
+        self.stats["retaken"] = len(bad)
+        for n, why in bad.items():
+            self._log("retake", line=n, reason=why)
+        first = sorted(bad)[:5]
+        self._say(f"rig capture: {len(bad)} frames listed in the manifest are missing or damaged "
+                  f"and are taken again (manifest lines {', '.join(map(str, first))}"
+                  + (", ..." if len(bad) > 5 else "") + f"; reasons in {f / 'events.jsonl'})")
 
     def _release(self) -> None:
         self.manifest.close()
@@ -495,8 +653,10 @@ class Session:
                 raise SessionError(f"cannot open the devices: {exc}") from None
             except OSError as exc:
                 raise DeviceError(f"cannot open the devices: {exc}") from exc
+            self._watch_links()
             self.rig.connect()
         else:
+            self._watch_links()
             try:
                 # After any failure (even one during the very first connect) the links may be
                 # dead: reopen them.
@@ -504,6 +664,15 @@ class Session:
             except OSError as exc:
                 raise DeviceError(f"cannot reopen the devices: {exc}") from exc
         self._had_connection = True
+        self._laser_off_confirmed = True  # connect() had EMIT OFF and SHUTTER CLOSE acknowledged
+        if not self._spr_checked:  # before anything moves (a ConfigError is not retried)
+            spr = self.rig.turntable.check_steps_per_rev()
+            self._spr_checked = True
+            if spr is None:
+                want = self.cfg.turntable.steps_per_rev
+                self._log("steps_per_rev unverified", steps_per_rev=want)
+                self._say("rig capture: warning: the turntable cannot report its steps per "
+                          f"revolution (SPR?); trusting turntable.steps_per_rev = {want}")
         self._check_estop()  # connect()'s replies carry the latch: before any motion
         if not self.rig.turntable.homed:
             self.rig.turntable.home()
@@ -512,6 +681,16 @@ class Session:
         self._angle_at = None
 
     _had_connection = False
+
+    def _watch_links(self) -> None:
+        for dev in (self.rig.projector, self.rig.turntable):
+            dev.client.on_recovered = self._on_recovered
+
+    def _on_recovered(self, device: str, text: str, problems: list[str]) -> None:
+        """A command answered only after resending: count and log the recovery."""
+        self.stats["resent"] += 1
+        self._log("recovered", device=device, command=text, resends=len(problems),
+                  problems=problems)
 
     def _check_estop(self, *, ask: bool = False) -> None:
         """SessionError if the projector's e-stop is latched; ``ask`` pings it first (fresh)."""
@@ -527,6 +706,7 @@ class Session:
         p = self.rig.projector
         if p.emitting is not False:
             p.laser_off()
+            self._laser_off_confirmed = True
         if p.shutter_open is not False:
             p.close_shutter()
 
@@ -539,6 +719,7 @@ class Session:
         if p.shutter_open is not True:
             p.open_shutter()
         if p.emitting is not True:
+            self._laser_off_confirmed = False
             p.laser_on()
 
     def _capture(self, unit: Unit, todo: list[int]) -> list:
@@ -582,15 +763,30 @@ class Session:
         self._connected = False
         self._angle_at = None
         self._log("fault", error=f"{type(exc).__name__}: {exc}", consecutive=self.failures)
-        if self.rig is not None:
-            self.rig.projector.make_safe()
+        if self.rig is not None and self.rig.projector.make_safe():
+            self._laser_off_confirmed = True
         limit = self.cfg.session.max_consecutive_failures
         if self.failures > limit:
-            raise SessionError(f"stopped after {self.failures} consecutive failures (laser off); "
-                               f"last: {exc}. Fix the cause, then run again with --resume")
+            laser = self._laser_state()
+            self._log("gave up", failures=self.failures, laser=laser)
+            raise DeviceLostError(f"stopped after {self.failures} consecutive device failures; "
+                                  f"{laser}; last: {exc}. Fix the cause, then run again with "
+                                  "--resume")
         if self.failures >= 3:
             self._say(f"rig capture: fault {self.failures}/{limit}: {exc}")
         time.sleep(min(0.05 * 2 ** (self.failures - 1), 2.0))
+
+    def _laser_state(self) -> str:
+        """What is known about the laser, for the message when the session gives up."""
+        if self._laser_off_confirmed:
+            return "laser confirmed off (EMIT OFF acknowledged after the last EMIT ON)"
+        if self.rig is None or not self._had_connection:
+            return ("laser state unknown (the projector was never reached; this capture did not "
+                    "switch it on)")
+        return (f"laser state UNKNOWN: the projector did not acknowledge EMIT OFF; its watchdog "
+                f"switches the beam off {self.cfg.projector.watchdog_ms} ms after the last "
+                "command it received, if it still runs: check it (rig status) or use the "
+                "hardware emergency stop")
 
     def _run_unit(self, unit: Unit, todo: list[int]) -> list:
         while True:
@@ -836,29 +1032,32 @@ class Session:
 
 def verify_session(folder, *, read_frames: bool = True) -> dict:
     """Check a session: every planned frame in the manifest exactly once, every EXR readable with
-    a matching checksum and frame index. Returns a report (``ok`` True when all hold)."""
+    a matching checksum and frame index. Returns a report (``ok`` True when all hold).
+
+    Raises :class:`SessionError` (one line) on a session.json that is missing or damaged, and
+    :class:`ManifestError` naming the line on a manifest line that is not a frame record or whose
+    ``file`` leaves the session folder (that path is never opened)."""
     from .config import parse_config
 
     folder = Path(folder)
-    meta = json.loads((folder / "session.json").read_text())
+    meta = read_session_meta(folder)
     cfg = parse_config((folder / "rig.toml").read_text(), base=folder)
     n = len(Plan(cfg.plan))
     if n != meta["frames"]:
         raise SessionError(f"{folder}: session.json says {meta['frames']} frames, plan has {n}")
     raw = (folder / "manifest.jsonl").read_bytes()
-    idx = Manifest.indices(raw[: raw.rfind(b"\n") + 1])
+    lines = raw[: raw.rfind(b"\n") + 1].split(b"\n")[:-1]
+    recs = [_manifest_line(folder, n, k, line) for k, line in enumerate(lines, 1)]
+    idx = np.asarray([r["i"] for r in recs], dtype=np.int64)
     counts = np.bincount(idx, minlength=n) if idx.size else np.zeros(n, dtype=np.int64)
     report = {"frames": n, "manifest_lines": int(idx.size),
               "missing": int(np.count_nonzero(counts == 0)),
               "duplicated": int(np.count_nonzero(counts > 1)), "bad_files": []}
     if read_frames:
-        for rec in Manifest.records(folder / "manifest.jsonl"):
-            try:
-                data, hdr = frameio.read_frame(folder / rec["file"])
-                if hdr["frame_index"] != rec["i"] or hdr["pixels_crc32"] != rec["crc32"]:
-                    raise frameio.FrameFileError("header does not match the manifest")
-            except (frameio.FrameFileError, OSError) as exc:
-                report["bad_files"].append(f"{rec['file']}: {exc}")
+        for rec in recs:
+            why = _check_frame(folder, rec)
+            if why is not None:
+                report["bad_files"].append(f"{rec['file']}: {why}")
     report["ok"] = (report["missing"] == 0 and report["duplicated"] == 0
                     and not report["bad_files"])
     return report

@@ -1,8 +1,11 @@
 """Driver for the turntable: absolute and relative moves in degrees, home, read-back, busy polling.
 
 The device counts motor steps (``steps_per_rev`` per turn, configured on both sides); the driver
-converts degrees at this one boundary. Moves are acknowledged at once with status ``BUSY``; the
-driver then polls ``POS?`` until ``IDLE`` and checks that the table stopped where it was sent.
+converts degrees at this one boundary, and :meth:`Turntable.check_steps_per_rev` refuses a
+configuration whose steps per revolution differ from what the device reports (``SPR?``): every
+recorded angle would be wrong by their ratio. Moves are acknowledged at once with status
+``BUSY``; the driver then polls ``POS?`` until ``IDLE`` and checks that the table stopped where
+it was sent.
 """
 
 from __future__ import annotations
@@ -10,7 +13,7 @@ from __future__ import annotations
 import time
 
 from ._checks import check_float, check_int
-from .errors import DeviceError, DeviceTimeout, ProtocolError
+from .errors import ConfigError, DeviceError, DeviceRefused, DeviceTimeout, ProtocolError
 from .protocol import LineClient, Reply
 from .transport import SerialTransport, Transport
 
@@ -84,6 +87,39 @@ class Turntable:
             raise DeviceError(f"unreadable position {rep.data!r}", device="turntable",
                               command=b"POS?") from None
         return steps, rep.status == "BUSY"
+
+    def device_steps_per_rev(self) -> int | None:
+        """The device's steps per revolution (``SPR?``), or ``None`` when the device cannot say
+        (it refuses ``SPR?`` as ``BADCMD``)."""
+        try:
+            rep = self._request("SPR?")
+        except DeviceRefused as exc:
+            if exc.reason == "BADCMD":
+                return None
+            raise
+        try:
+            spr = int(rep.data)
+        except ValueError:
+            spr = 0
+        if spr < 1:
+            raise DeviceError(f"unreadable steps per revolution {rep.data!r}", device="turntable",
+                              command=b"SPR?")
+        return spr
+
+    def check_steps_per_rev(self) -> int | None:
+        """Compare ``steps_per_rev`` with the device's (``SPR?``) before anything moves.
+
+        Returns the device's value, or ``None`` when it cannot report it (nothing to compare).
+        Raises :class:`~rig.errors.ConfigError` on a mismatch: moves would land at the wrong
+        angles and every recorded angle would be wrong.
+        """
+        spr = self.device_steps_per_rev()
+        if spr is not None and spr != self.steps_per_rev:
+            raise ConfigError(
+                f"turntable.steps_per_rev is {self.steps_per_rev}, but the turntable reports "
+                f"{spr} steps per revolution (SPR?): every angle would be off by a factor "
+                f"{spr / self.steps_per_rev:g}; set steps_per_rev = {spr} in rig.toml")
+        return spr
 
     def position_deg(self) -> float:
         """The current angle in degrees, in [0, 360)."""

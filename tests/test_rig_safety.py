@@ -324,5 +324,5 @@ def test_status_is_read_only(emu, tmp_path):
     r = rig_cli("status", "--config", tmp_path / "rig.toml", "--json")
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["projector"]["emitting"] is True
-    assert p.executed == ["VER", "STATUS"] and emu.turntable.executed == ["VER", "POS?"]
+    assert p.executed == ["VER", "STATUS"] and emu.turntable.executed == ["VER", "SPR?", "POS?"]
     assert p.emit is True

@@ -19,7 +19,14 @@ from rig.emulators import EmulatorSet
 from rig.errors import ConfigError
 from rig.frames import read_frame
 from rig.plan import Plan
-from rig.session import Manifest, ManifestError, Session, SessionError, verify_session
+from rig.session import (
+    DeviceLostError,
+    Manifest,
+    ManifestError,
+    Session,
+    SessionError,
+    verify_session,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -244,7 +251,8 @@ class TestCapture:
         emu.projector.faults.silent_s = 60.0
         emu.projector.faults.inject("silent")
         text = config_text(emu, max_consecutive_failures=2)
-        with pytest.raises(SessionError, match="stopped after 3 consecutive failures"):
+        with pytest.raises(DeviceLostError, match="stopped after 3 consecutive device failures; "
+                           r"laser state unknown \(the projector was never reached"):
             run_session(emu, tmp_path / "S", text)
 
     def test_disk_full_pauses(self, emu, tmp_path):
