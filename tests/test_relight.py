@@ -36,6 +36,17 @@ def _valid(atlas, a):
     return np.asarray(a).reshape(*np.shape(a)[:-2], -1)[..., atlas.valid_index]
 
 
+def _interior(atlas):
+    """``(H, W)``: valid texels whose 8 neighbours are valid (their square lies on the mesh)."""
+    m = np.pad(atlas.mask, 1)
+    H, W = atlas.mask.shape
+    out = atlas.mask.copy()
+    for di in range(3):
+        for dj in range(3):
+            out &= m[di:di + H, dj:dj + W]
+    return out
+
+
 class TestLights:
     def test_point_light_inverse_square_cosine(self, plane):
         h = 20.0
@@ -46,10 +57,20 @@ class TestLights:
         expect = 2.0 * h / d**3  # E = I cos / d^2, cos = h / d
         got = _valid(plane, il.irradiance)
         assert got.shape == (2, plane.n_valid)
-        np.testing.assert_allclose(got[0], expect, rtol=1e-5)
-        np.testing.assert_allclose(got[1], expect / 2, rtol=1e-5)
-        np.testing.assert_allclose(_valid(plane, il.cos_i), h / d, rtol=1e-5)
+        # a texel's value is its footprint's mean (midpoint rule, 2 x 2 per texel): within
+        # (pitch / d)^2 of the centre's value, on the texels whose whole square is the plate's
+        inner = _valid(plane, _interior(plane))
+        np.testing.assert_allclose(got[0][inner], expect[inner], rtol=3e-4)
+        np.testing.assert_allclose(got[1][inner], expect[inner] / 2, rtol=3e-4)
+        np.testing.assert_allclose(_valid(plane, il.cos_i)[inner], (h / d)[inner], rtol=3e-4)
         assert (il.irradiance[:, ~plane.mask] == 0).all()
+        # the flux on the whole plate: I int int h / d^3 dx dy (scipy quadrature)
+        from scipy.integrate import dblquad
+
+        ref = dblquad(lambda y, x: 2.0 * h / ((x - pos[0]) ** 2 + (y - pos[1]) ** 2 + h * h)
+                      ** 1.5, -5, 5, -5, 5, epsabs=1e-12)[0]
+        total = float((il.irradiance[0] * plane.area_mm2).sum())
+        assert total == pytest.approx(ref, rel=1e-4)
 
     def test_back_facing_is_dark(self, plane):
         il = R.illuminate(plane, R.PointLight((0.0, 0.0, -10.0), 1.0), 1)
@@ -93,7 +114,8 @@ class TestLights:
         r = np.linalg.norm(plane.position[..., :2], axis=-1)
         inside = plane.mask & (r < 10.0 * math.tan(math.radians(14.0)))
         outside = plane.mask & (r > 10.0 * math.tan(math.radians(16.0)))
-        np.testing.assert_allclose(e_s[inside], e_p[inside], rtol=1e-6)
+        # both footprint means; the spot samples finer near its edge
+        np.testing.assert_allclose(e_s[inside], e_p[inside], rtol=1e-4)
         assert (e_s[outside] == 0).all() and outside.any()
 
     def test_projected_checker(self, plane):
@@ -108,7 +130,8 @@ class TestLights:
             np.abs(y) < half - 0.3)
         on = core & (((x < 0) & (y > 0)) | ((x > 0) & (y < 0)))  # checker: TL and BR on
         off = core & ~on
-        np.testing.assert_allclose(e[on], e_p[on], rtol=1e-6)
+        # both footprint means, sampled at different rates (finer under the projector)
+        np.testing.assert_allclose(e[on], e_p[on], rtol=1e-4)
         assert (e[off] == 0).all() and off.any()
         assert (e[plane.mask & (np.abs(x) > half + 0.3)] == 0).all()
 

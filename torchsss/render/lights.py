@@ -146,9 +146,16 @@ class Illumination:
     Attributes:
         irradiance: ``(C, H, W)`` float32 irradiance on the surface ``E_s`` [W mm^-2] (cosine and
             shadowing included; 0 outside the mask).
-        cos_i: ``(H, W)`` float32 cosine of the incidence angle (0 where unlit or back-facing).
+        cos_i: ``(H, W)`` float32 cosine of the incidence angle (0 where unlit or back-facing);
+            over a texel's footprint, the irradiance-weighted mean.
+        samples: ``None`` (``irradiance`` and ``cos_i`` are all there is), or the footprint
+            samples the texel means were made of, ``(texel (N,) int64 flat index, weight (C, N)
+            float64, cos (N,) float64)``: texel ``t``'s irradiance is the sum of ``weight`` over
+            its samples, and the flux entering it ``A_t sum weight F_t(cos)``, so the Fresnel
+            term follows the incidence angle within the footprint (lit samples only).
     """
 
     irradiance: np.ndarray
     cos_i: np.ndarray
+    samples: tuple | None = None
 

@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -61,6 +62,7 @@ __all__ = [
     "atlas_bounds",
     "illuminate",
     "entering_flux",
+    "flux_summary",
     "exit_radiance_factor",
     "default_camera",
     "default_light_position",
@@ -126,86 +128,360 @@ def atlas_bounds(atlas) -> tuple[np.ndarray, float]:
 
 
 
+# ---------------------------------------------------------------------------------------------
+# texel footprints: each texel's square in the atlas, sampled on the surface it covers
+
+_BASE_RATE = 2       # sub-samples per texel side for point, spot and projector lights
+_FINE_RATE = 16      # ... where those differ within a texel (shadow, cone and pattern edges)
+_LASER_RATE = 8      # laser: at least this many, and a sub-pitch <= 0.4 w
+_MAX_RATE = 256      # ... up to this many
+_EDGE_SPREAD = 0.25  # refine a texel whose samples differ by more than this fraction
+_LASER_REACH = 4.0   # the Gaussian beam is cut at this many radii w (exp(-32) beyond)
+_FOOTPRINTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+class _Footprints:
+    """Per-atlas geometry for sampling texel footprints (built once per atlas, cached).
+
+    Texel-space coordinates are ``x = u W`` (columns), ``y = (1 - v) H`` (rows); texel
+    ``(i, j)`` is the square ``[j, j + 1] x [i, i + 1]``. Squares to sample: the valid texels and
+    the invalid ones 8-adjacent to them (the strip between a chart's outer texel squares and its
+    edge: their surface goes to the nearest valid texel of the same chart, as the atlas gives that
+    strip's area to the chart's border texels).
+    """
+
+    def __init__(self, atlas):
+        H, W = atlas.mask.shape
+        self.H, self.W = H, W
+        faces = np.asarray(atlas.faces, np.int64)
+        uv = np.asarray(atlas.uv, np.float64)
+        px = np.stack([uv[:, 0] * W, (1.0 - uv[:, 1]) * H], 1)[faces]  # (F, 3, 2)
+        mm = np.asarray(atlas.vertices, np.float64)[faces]  # (F, 3, 3)
+        e2 = np.stack([px[:, 1] - px[:, 0], px[:, 2] - px[:, 0]], 2)  # (F, 2, 2) columns
+        det = e2[:, 0, 0] * e2[:, 1, 1] - e2[:, 0, 1] * e2[:, 1, 0]
+        ok = np.abs(det) > 1e-14
+        inv = np.zeros_like(e2)
+        d = np.where(ok, det, 1.0)
+        inv[:, 0, 0], inv[:, 1, 1] = e2[:, 1, 1] / d, e2[:, 0, 0] / d
+        inv[:, 0, 1], inv[:, 1, 0] = -e2[:, 0, 1] / d, -e2[:, 1, 0] / d
+        e3 = np.stack([mm[:, 1] - mm[:, 0], mm[:, 2] - mm[:, 0]], 2)  # (F, 3, 2)
+        jac = e3 @ inv  # (F, 3, 2): d(3D point) / d(texel coordinates) [mm per texel]
+        cr = np.cross(e3[..., 0], e3[..., 1])
+        a3 = 0.5 * np.linalg.norm(cr, axis=1)
+        # 3D area per texel^2 of each face, its largest stretch and its geometric normal
+        self.ratio = np.where(ok, a3 / np.maximum(0.5 * np.abs(det), 1e-300), 0.0)
+        self.pitch = np.where(ok, np.linalg.svd(jac, compute_uv=False)[:, 0], 0.0)
+        self.normal = cr / np.maximum(2 * a3, 1e-300)[:, None]
+        self.origin, self.inv, self.mm, self.ok = px[:, 0], inv, mm, ok
+        self.face_chart = np.asarray(atlas.face_chart, np.int64)
+        # (square, face) pairs whose boxes overlap, sorted by square
+        lo = np.floor(px.min(1)).astype(np.int64)
+        hi = np.floor(px.max(1)).astype(np.int64)
+        lo = np.clip(lo, 0, [W - 1, H - 1])
+        hi = np.clip(hi, 0, [W - 1, H - 1])
+        nx, ny = hi[:, 0] - lo[:, 0] + 1, hi[:, 1] - lo[:, 1] + 1
+        cnt = np.where(ok, nx * ny, 0)
+        f = np.repeat(np.arange(len(faces)), cnt)
+        k = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        sq = (lo[f, 1] + k // nx[f]) * W + lo[f, 0] + k % nx[f]
+        order = np.argsort(sq, kind="stable")
+        self.pair_sq, self.pair_face = sq[order], f[order]
+        mask = np.asarray(atlas.mask, bool)
+        self.squares = np.flatnonzero(_dilate(mask).reshape(-1))
+        self.mask = mask.reshape(-1)
+        self.chart = np.asarray(atlas.chart_id, np.int64).reshape(-1)
+        self.area = np.asarray(atlas.area_mm2, np.float64).reshape(-1)
+
+    def _lattice(self, squares: np.ndarray, S: int):
+        """The ``S x S`` midpoint lattice points of texel squares ``squares`` that lie in a face:
+        ``(square, face, point (N, 2) in texel space, barycentrics (N, 3))``."""
+        W = self.W
+        lo = np.searchsorted(self.pair_sq, squares, "left")
+        hi = np.searchsorted(self.pair_sq, squares, "right")
+        n_c = hi - lo
+        q = np.repeat(np.arange(len(squares)), n_c)
+        pf = self.pair_face[np.repeat(lo, n_c) + np.arange(int(n_c.sum()))
+                            - np.repeat(np.cumsum(n_c) - n_c, n_c)]
+        t = (np.arange(S) + 0.5) / S
+        oy, ox = (a.reshape(-1) for a in np.meshgrid(t, t, indexing="ij"))
+        sub = np.tile(np.arange(S * S), len(q))
+        qq, ff = np.repeat(q, S * S), np.repeat(pf, S * S)
+        sqq = squares[qq]
+        p = np.stack([sqq % W + ox[sub], sqq // W + oy[sub]], 1)
+        # barycentric coordinates of p in its candidate face (texel space)
+        lam12 = np.einsum("nij,nj->ni", self.inv[ff], p - self.origin[ff])
+        lam = np.concatenate([1.0 - lam12.sum(1, keepdims=True), lam12], 1)
+        score = lam.min(1)
+        keep = score >= -1e-9
+        qq, ff, sub, p, lam, score = qq[keep], ff[keep], sub[keep], p[keep], lam[keep], score[keep]
+        # a point on an edge shared by two faces goes to the one it lies deeper in
+        key = qq * (S * S) + sub
+        order = np.lexsort((-score, key))
+        first = order[np.r_[True, key[order][1:] != key[order][:-1]]] if len(order) else order
+        return squares[qq[first]], ff[first], p[first], np.clip(lam[first], 0.0, 1.0)
+
+    def samples(self, squares: np.ndarray, S: int) -> dict:
+        """The ``S x S`` midpoint sub-samples of texel squares ``squares`` (flat indices) that
+        lie on the surface: ``sq`` (the square), ``texel`` (the valid texel it counts for),
+        ``x`` (N, 3) [mm], ``n`` (N, 3) geometric normal, ``a`` (N,) surface area [mm^2] (its
+        face's area per texel^2 over ``S^2``: a lattice point's share of the surface; sharing
+        each face's exact area among its points instead converges more slowly for a spot)."""
+        H, W = self.H, self.W
+        squares = np.unique(np.asarray(squares, np.int64))
+        sq, ff, p, lam = self._lattice(squares, S)
+        a = self.ratio[ff] / (S * S)
+        texel = np.where(self.mask[sq], sq, -1)
+        # a point in an invalid square: the nearest valid texel of the same chart around it
+        out = np.flatnonzero(texel < 0)
+        if len(out):
+            i0, j0 = sq[out] // W, sq[out] % W
+            best = np.full(len(out), np.inf)
+            chart = self.face_chart[ff[out]]
+            for di in (-1, 0, 1):
+                for dj in (-1, 0, 1):
+                    i, j = i0 + di, j0 + dj
+                    inb = (i >= 0) & (i < H) & (j >= 0) & (j < W)
+                    nb = np.clip(i, 0, H - 1) * W + np.clip(j, 0, W - 1)
+                    good = inb & self.mask[nb] & (self.chart[nb] == chart)
+                    dist = (p[out, 0] - j - 0.5) ** 2 + (p[out, 1] - i - 0.5) ** 2
+                    better = good & (dist < best)
+                    best = np.where(better, dist, best)
+                    texel[out[better]] = nb[better]
+        ok = texel >= 0
+        ff = ff[ok]
+        x = np.einsum("nk,nkd->nd", lam[ok], self.mm[ff])
+        return {"sq": sq[ok], "texel": texel[ok], "x": x, "n": self.normal[ff], "a": a[ok],
+                "pitch": self.pitch[ff]}
+
+
+def _dilate(m: np.ndarray) -> np.ndarray:
+    """``(H, W)`` bool grown by one texel (8-neighbourhood)."""
+    H, W = m.shape
+    g = np.zeros((H + 2, W + 2), bool)
+    for di in range(3):
+        for dj in range(3):
+            g[di:di + H, dj:dj + W] |= m
+    return g[1:-1, 1:-1]
+
+
+def _footprints(atlas) -> _Footprints:
+    try:
+        fp = _FOOTPRINTS.get(atlas)
+    except TypeError:  # not weak-referenceable
+        return _Footprints(atlas)
+    if fp is None:
+        fp = _Footprints(atlas)
+        _FOOTPRINTS[atlas] = fp
+    return fp
+
+
+def _check_outside(fn: str, name: str, pos: np.ndarray, scene) -> None:
+    """A light must not sit inside a closed mesh (it would light the inside of the surface)."""
+    if scene is None or not scene.is_watertight:
+        return
+    lo, hi = scene.bounds
+    if not ((pos > lo).all() and (pos < hi).all()):
+        return
+    if bool(scene.contains(pos[None])[0]):
+        raise RelightError(f"{fn}(): {name} must lie outside the object; got "
+                           f"({pos[0]:g}, {pos[1]:g}, {pos[2]:g}) mm, inside the mesh")
+
+
+class _Light:
+    """One light checked once, evaluated at any surface points: the irradiance on the surface
+    ``E_s = E_perp cos(theta_i) V`` (C, N) [W mm^-2] and ``cos(theta_i)`` (N,)."""
+
+    def __init__(self, fn: str, light, C: int, scene, eps: float, shadows: bool):
+        self.light, self.C, self.scene, self.eps, self.shadows = light, C, scene, eps, shadows
+        if isinstance(light, LaserSpot):
+            self.o = vec3(fn, "origin_mm", light.origin_mm)
+            self.d = unit_vector(fn, "direction", light.direction)
+            self.P = per_channel(fn, "power_w", light.power_w, C)
+            self.w = float(light.radius_mm)
+            if not (math.isfinite(self.w) and self.w > 0):
+                raise RelightError(f"{fn}(): radius_mm must be > 0; got {light.radius_mm!r}")
+            _check_outside(fn, "origin_mm", self.o, scene)
+            return
+        if not isinstance(light, (PointLight, SpotLight, ProjectedPattern)):
+            raise RelightError(f"{fn}(): light must be a PointLight, SpotLight, LaserSpot or "
+                               f"ProjectedPattern; got {type(light).__name__}")
+        self.pos = vec3(fn, "position_mm", light.position_mm)
+        self.I0 = per_channel(fn, "intensity_w_sr", light.intensity_w_sr, C)
+        if isinstance(light, SpotLight):
+            self.axis = unit_vector(fn, "direction", light.direction)
+            self.cone, self.soft = math.radians(light.cone_deg), math.radians(light.falloff_deg)
+            if not (0 < self.cone < math.pi and 0 <= self.soft <= self.cone):
+                raise RelightError(f"{fn}(): cone_deg must be in (0, 180) and falloff_deg in "
+                                   f"[0, cone_deg]; got {light.cone_deg}, {light.falloff_deg}")
+        elif isinstance(light, ProjectedPattern):
+            _pattern_gain(fn, light, self.pos[None] + 1.0, C)  # checks the pattern once
+        _check_outside(fn, "position_mm", self.pos, scene)
+        self.fn = fn
+
+    def __call__(self, x: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        C = self.C
+        if isinstance(self.light, LaserSpot):
+            rel = x - self.o
+            along = rel @ self.d
+            rho2 = np.maximum(np.einsum("nd,nd->n", rel, rel) - along**2, 0.0)
+            l_dir = np.broadcast_to(-self.d, x.shape)
+            cos = n @ -self.d
+            # Gaussian beam: E_perp = 2 P / (pi w^2) exp(-2 rho^2 / w^2), cut at 4 w
+            lit = (along > 0) & (rho2 < (_LASER_REACH * self.w) ** 2) & (cos > 0)
+            e_perp = np.zeros((C, len(x)))
+            prof = np.exp(-2.0 * rho2[lit] / self.w**2) * 2.0 / (math.pi * self.w**2)
+            e_perp[:, lit] = self.P[:, None] * prof[None]
+            d_light = along  # the beam starts at its origin's plane
+        else:
+            to_l = self.pos - x
+            d_light = np.linalg.norm(to_l, axis=1)
+            l_dir = to_l / np.maximum(d_light, 1e-300)[:, None]
+            cos = np.einsum("nd,nd->n", n, l_dir)
+            gain = np.ones((1, len(x)))
+            if isinstance(self.light, SpotLight):
+                ang = np.arccos(np.clip(-l_dir @ self.axis, -1.0, 1.0))
+                t = np.clip((self.cone - ang) / max(self.soft, 1e-12), 0.0, 1.0)
+                gain = (t * t * (3 - 2 * t))[None]  # smoothstep edge
+            elif isinstance(self.light, ProjectedPattern):
+                gain = _pattern_gain(self.fn, self.light, x, C)[0]
+            # point source: E_perp = I(omega) / d^2
+            e_perp = self.I0[:, None] * gain / np.maximum(d_light, 1e-12)[None] ** 2
+            lit = (cos > 0) & (gain.max(0) > 0)
+        if self.shadows and lit.any():
+            idx = np.flatnonzero(lit)
+            eps = self.eps
+            t = _first_hit_distance(self.scene, x[idx] + eps * l_dir[idx],
+                                    np.ascontiguousarray(l_dir[idx]))
+            lit = lit.copy()
+            lit[idx[t < (d_light[idx] - 2 * eps)]] = False
+        cos_lit = np.where(lit, np.clip(cos, 0.0, 1.0), 0.0)
+        return e_perp * cos_lit[None], cos_lit
+
+
+def _sample_rates(fp: _Footprints, ev: _Light, squares: np.ndarray) -> tuple[int, int]:
+    """Sub-samples per texel side: first pass, and the texels refined after it."""
+    near = np.isin(fp.pair_sq, squares)
+    pitch = float(fp.pitch[fp.pair_face[near]].max()) if near.any() else 1.0
+    if isinstance(ev.light, LaserSpot):
+        # midpoint rule on a Gaussian of std w / 2: a sub-pitch of 0.4 w is exact to 1e-6 on
+        # one plane; 8 per side at least, as a lattice point carries its face's area per
+        # texel^2 and faces split a texel's points unevenly (+1.2% at 2 per side on the sphere)
+        s = int(min(_MAX_RATE, max(_LASER_RATE, math.ceil(pitch / (0.4 * ev.w)))))
+        return s, s
+    return _BASE_RATE, _FINE_RATE
+
+
+def _pattern_rate(ev: _Light, x: np.ndarray, pitch: float) -> int:
+    """Sub-samples per texel side that put two on each projector pixel at the nearest of the
+    points ``x`` (N, 3) [mm]."""
+    pat = np.asarray(ev.light.pattern)
+    px_rad = 2 * math.tan(math.radians(ev.light.fov_deg) / 2) / pat.shape[-1]
+    dmin = float(np.linalg.norm(x - ev.pos, axis=1).min())
+    return int(min(32, max(_FINE_RATE, math.ceil(2 * pitch / max(dmin * px_rad, 1e-12)))))
+
+
 def illuminate(atlas, light, channels: int, *, scene=None, shadows: bool = True) -> Illumination:
-    """Irradiance on every valid texel of ``atlas`` from one light.
+    """Irradiance on every valid texel of ``atlas`` from one light, integrated over each
+    texel's footprint.
+
+    Each texel's square in the atlas is sampled on the surface it covers (midpoint rule on an
+    ``S x S`` grid in texel space, each sample on its own face with that face's geometric
+    normal and area; the sliver between a chart's outer texel squares and its edge counts for
+    the nearest texel of the chart): a texel's irradiance is the flux on its footprint over
+    its atlas area ``A_t``, ``E_t = sum_s a_s E_s / A_t``, so ``A_t E_t`` is the flux on the
+    texel's surface and ``sum_t A_t E_t`` the flux on the whole surface, whatever the size of
+    the spot (under even light ``E_t`` differs from ``E`` by the ratio of the footprint's area
+    to ``A_t``: at a chart's border ``A_t`` is a share of the chart's area). ``S``: a laser of
+    ``1/e^2`` radius ``w`` gets at least 8 per side and a sub-pitch of at most ``0.4 w`` (up
+    to 256 per side) on the texels within ``4 w`` of its axis; other lights get 2 per side,
+    refined to 16 (with their neighbours) where those differ by more than 25% or a lit / unlit
+    boundary passes (shadow, cone and pattern edges, a light close to the surface), a
+    projector to two samples per pattern pixel where its pixels are smaller (at most 32).
 
     Args:
         atlas: :class:`torchsss.geometry.atlas.Atlas`.
         light: :class:`PointLight`, :class:`SpotLight`, :class:`LaserSpot` or
-            :class:`ProjectedPattern`.
+            :class:`ProjectedPattern`; a light inside the (closed) mesh is an error.
         channels: number of spectral channels ``C``.
         scene: the ray-casting mesh (default :func:`scene_mesh`; pass one to reuse it).
-        shadows: cast shadow rays (``False``: every front-facing texel is lit).
+        shadows: cast shadow rays (``False``: every front-facing sample is lit).
 
     Returns:
-        :class:`Illumination`.
+        :class:`Illumination` (with its ``samples``, for :func:`entering_flux`).
     """
     fn = "illuminate"
     H, W = atlas.mask.shape
-    vi = atlas.valid_index
-    x = np.asarray(atlas.position, np.float64).reshape(-1, 3)[vi]
-    n = np.asarray(atlas.normal, np.float64).reshape(-1, 3)[vi]
-    if scene is None and shadows:
-        scene = scene_mesh(atlas)
-    eps = _EPS_REL * atlas_bounds(atlas)[1]
     C = int(channels)
+    scene = scene_mesh(atlas) if scene is None else scene
+    eps = _EPS_REL * atlas_bounds(atlas)[1]
+    ev = _Light(fn, light, C, scene, eps, shadows)
+    fp = _footprints(atlas)
+    squares = fp.squares
+    sel = None
     if isinstance(light, LaserSpot):
-        o = vec3(fn, "origin_mm", light.origin_mm)
-        d = unit_vector(fn, "direction", light.direction)
-        P = per_channel(fn, "power_w", light.power_w, C)
-        w = float(light.radius_mm)
-        if not w > 0:
-            raise RelightError(f"{fn}(): radius_mm must be > 0; got {light.radius_mm!r}")
-        rel = x - o
-        along = rel @ d
+        # only the texels within reach of the beam (and their neighbours' slivers)
+        vi = atlas.valid_index
+        x = np.asarray(atlas.position, np.float64).reshape(-1, 3)[vi]
+        rel = x - ev.o
+        along = rel @ ev.d
         rho2 = np.einsum("nd,nd->n", rel, rel) - along**2
-        l_dir = np.broadcast_to(-d, x.shape)
-        cos = n @ -d
-        # Gaussian beam: E_perp = 2 P / (pi w^2) exp(-2 rho^2 / w^2); only within 4 w matters
-        near = (along > 0) & (rho2 < (4 * w) ** 2) & (cos > 0)
-        e_perp = np.zeros((C, len(x)))
-        prof = np.exp(-2.0 * rho2[near] / w**2) * 2.0 / (math.pi * w**2)
-        e_perp[:, near] = P[:, None] * prof[None]
-        lit = near
-        d_light = np.full(len(x), np.inf)
-    else:
-        pos = vec3(fn, "position_mm", light.position_mm)
-        I0 = per_channel(fn, "intensity_w_sr", light.intensity_w_sr, C)
-        to_l = pos - x
-        d_light = np.linalg.norm(to_l, axis=1)
-        l_dir = to_l / np.maximum(d_light, 1e-300)[:, None]
-        cos = np.einsum("nd,nd->n", n, l_dir)
-        gain = np.ones((C, len(x)))
-        if isinstance(light, SpotLight):
-            axis = unit_vector(fn, "direction", light.direction)
-            cone, soft = math.radians(light.cone_deg), math.radians(light.falloff_deg)
-            if not (0 < cone < math.pi and 0 <= soft <= cone):
-                raise RelightError(f"{fn}(): cone_deg must be in (0, 180) and falloff_deg in "
-                                   f"[0, cone_deg]; got {light.cone_deg}, {light.falloff_deg}")
-            ang = np.arccos(np.clip(-l_dir @ axis, -1.0, 1.0))
-            t = np.clip((cone - ang) / max(soft, 1e-12), 0.0, 1.0)
-            gain = gain * (t * t * (3 - 2 * t))[None]  # smoothstep edge
-        elif isinstance(light, ProjectedPattern):
-            gain = gain * _pattern_gain(fn, light, x, C)[0]
-        elif not isinstance(light, PointLight):
-            raise RelightError(f"{fn}(): light must be a PointLight, SpotLight, LaserSpot or "
-                               f"ProjectedPattern; got {type(light).__name__}")
-        # point source: E_perp = I(omega) / d^2
-        e_perp = I0[:, None] * gain / np.maximum(d_light, 1e-12)[None] ** 2
-        lit = (cos > 0) & (gain.max(0) > 0)
-    if shadows and lit.any():
-        idx = np.flatnonzero(lit)
-        t = _first_hit_distance(scene, x[idx] + eps * l_dir[idx], np.ascontiguousarray(
-            l_dir[idx]))
-        blocked = t < (d_light[idx] - 2 * eps)
-        lit = lit.copy()
-        lit[idx[blocked]] = False
-    cos_lit = np.where(lit, np.clip(cos, 0.0, 1.0), 0.0)
-    irr = np.zeros((C, H * W), np.float32)
-    irr[:, vi] = e_perp * cos_lit[None]
-    cos_map = np.zeros(H * W, np.float32)
-    cos_map[vi] = cos_lit
-    return Illumination(irr.reshape(C, H, W), cos_map.reshape(H, W))
+        reach = _LASER_REACH * ev.w + 2.0 * float(fp.pitch[fp.ok].max(initial=0.0))
+        sel = np.zeros(H * W, bool)
+        sel[vi[(rho2 < reach**2) & (along > -reach)]] = True
+        squares = np.flatnonzero(_dilate(sel.reshape(H, W)).reshape(-1) & np.isin(
+            np.arange(H * W), fp.squares))
+    s1, s2 = _sample_rates(fp, ev, squares)
+    smp = fp.samples(squares, s1)
+    e, cos = ev(smp["x"], smp["n"])
+    if s2 > s1 and len(e[0]):
+        # refine the squares whose samples differ (edges), and under a projector whose pixels
+        # are finer than the first pass, every lit square
+        tot = e.sum(0)
+        k = np.searchsorted(squares, smp["sq"])
+        hi = np.zeros(len(squares))
+        lo = np.full(len(squares), np.inf)
+        np.maximum.at(hi, k, tot)
+        np.minimum.at(lo, k, tot)
+        # ... and, as an edge can cross a texel between its first samples, the squares around
+        # them and around every lit / unlit boundary
+        grid = np.zeros((2, H * W), bool)
+        grid[0, squares] = hi - lo > _EDGE_SPREAD * hi
+        grid[1, squares] = hi > 0
+        lit_sq = grid[1].reshape(H, W)
+        edge = _dilate(lit_sq) & _dilate(~lit_sq)
+        redo = _dilate(grid[0].reshape(H, W) | edge).reshape(-1)[squares]
+        if isinstance(light, ProjectedPattern) and (hi > 0).any():
+            lit_x = smp["x"][tot > 0]
+            s2 = _pattern_rate(ev, lit_x, float(smp["pitch"].max()))
+            pat_px = np.linalg.norm(lit_x - ev.pos, axis=1).min() * 2 * math.tan(
+                math.radians(light.fov_deg) / 2) / np.asarray(light.pattern).shape[-1]
+            if pat_px < 2.0 * float(smp["pitch"].max()) / s1:
+                redo |= hi > 0
+        if redo.any():
+            keep = ~redo[k]
+            fine = fp.samples(squares[redo], s2)
+            e2, cos2 = ev(fine["x"], fine["n"])
+            smp = {key: np.concatenate([smp[key][keep], fine[key]]) for key in smp}
+            e, cos = np.concatenate([e[:, keep], e2], 1), np.concatenate([cos[keep], cos2])
+    texel, a = smp["texel"], smp["a"]
+    if sel is not None:  # a sliver counted for a texel out of the beam's reach: not sampled
+        ok = sel[texel]
+        texel, a, e, cos = texel[ok], a[ok], e[:, ok], cos[ok]
+    # the flux on each texel's footprint over its atlas area: E_t = sum_s a_s E_s / A_t (the
+    # atlas's A_t at a chart's border is its share of the chart's area, not its footprint's:
+    # dividing by the samples' own area instead would scale the flux of a small spot there)
+    a_t = np.asarray(atlas.area_mm2, np.float64).reshape(-1)
+    a_t = np.where(a_t > 0, a_t, np.bincount(texel, a, H * W))
+    wgt = e * (a / np.where(a_t > 0, a_t, 1.0)[texel])[None]
+    lit = e.sum(0) > 0
+    texel, wgt, cos = texel[lit], wgt[:, lit], cos[lit]
+    irr = np.stack([np.bincount(texel, wgt[c], H * W) for c in range(C)])
+    wsum = wgt.sum(0)
+    tot = np.bincount(texel, wsum, H * W)
+    cos_map = np.where(tot > 0, np.bincount(texel, wsum * cos, H * W) / np.where(
+        tot > 0, tot, 1.0), 0.0)
+    return Illumination(irr.reshape(C, H, W).astype(np.float32),
+                        cos_map.reshape(H, W).astype(np.float32), samples=(texel, wgt, cos))
 
 
 def _pattern_gain(fn: str, light: ProjectedPattern, x: np.ndarray, C: int):
@@ -234,7 +510,9 @@ def _pattern_gain(fn: str, light: ProjectedPattern, x: np.ndarray, C: int):
 
 
 def entering_flux(illum: Illumination, area_mm2, eta: float) -> np.ndarray:
-    """The model's input: flux entering per texel ``Phi = E_s F_t(cos theta_i, eta) A`` [W].
+    """The model's input: flux entering per texel ``Phi = A int F_t(cos theta_i, eta) E_s``
+    [W], the Fresnel transmittance taken at each footprint sample of :func:`illuminate` (with no
+    samples: ``E_s F_t(cos_i) A`` per texel).
 
     Args:
         illum: from :func:`illuminate`.
@@ -248,10 +526,30 @@ def entering_flux(illum: Illumination, area_mm2, eta: float) -> np.ndarray:
 
     from torchsss.physics.optics import fresnel_transmittance
 
-    ft = fresnel_transmittance(torch.from_numpy(np.asarray(illum.cos_i, np.float64)),
-                               float(eta)).numpy()
-    return (illum.irradiance * ft[None] * np.asarray(area_mm2, np.float64)[None]).astype(
-        np.float32)
+    area = np.asarray(area_mm2, np.float64)
+    if illum.samples is None:
+        ft = fresnel_transmittance(torch.from_numpy(np.asarray(illum.cos_i, np.float64)),
+                                   float(eta)).numpy()
+        return (illum.irradiance * ft[None] * area[None]).astype(np.float32)
+    texel, wgt, cos = illum.samples
+    C, H, W = illum.irradiance.shape
+    ft = fresnel_transmittance(torch.from_numpy(np.asarray(cos, np.float64)), float(eta)).numpy()
+    out = np.stack([np.bincount(texel, wgt[c] * ft, H * W) for c in range(C)])
+    return (out.reshape(C, H, W) * area[None]).astype(np.float32)
+
+
+def flux_summary(result: dict) -> str:
+    """``"flux entering L635nm 0.972 mW, L532nm 0.972 mW, L476nm 0.972 mW"``: the entering flux
+    of a :func:`relight` result per channel (channels are never added: each is its own
+    wavelength's power)."""
+    names = result.get("channels") or [f"c{i}" for i in range(len(result["flux_entering_w"]))]
+    parts = []
+    for name, w in zip(names, result["flux_entering_w"], strict=False):
+        for unit, f in (("W", 1.0), ("mW", 1e3), ("uW", 1e6), ("nW", 1e9)):
+            if abs(w) * f >= 0.1 or unit == "nW":
+                break
+        parts.append(f"{name} {w * f:.4g} {unit}")
+    return "flux entering " + ", ".join(parts)
 
 
 def exit_radiance_factor(cos_o, eta: float) -> np.ndarray:
