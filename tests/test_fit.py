@@ -280,11 +280,12 @@ class TestSelection:
         assert again == pytest.approx(h["validation_rel_l2"][k], rel=1e-6)
 
     def test_falls_back_to_the_homogeneous_start(self):
-        """A training run that only hurts (a learning rate 100x too large) returns the
-        homogeneous start: the held-out error is that of one material, not of the wreck."""
+        """A training run that only hurts (the corrections' learning rate 60x too large; the
+        maps' stays 0.05) returns the homogeneous start: the held-out error is that of one
+        material, not of the wreck."""
         truth, data = self._data()
-        over = {"optim": {"steps": 20, "select_every": 5, "init_steps": 40, "lr": 0.05,
-                          "lr_maps_scale": 100.0, "batch_size": 8, "warmup_steps": 0},
+        over = {"optim": {"steps": 20, "select_every": 5, "init_steps": 40, "lr": 3.0,
+                          "lr_maps_scale": 1 / 60, "batch_size": 8, "warmup_steps": 0},
                 "eval_every": 0}
         cfg = small_config(**over)
         model, _ = F.build_model(plane_atlas(), cfg, 1)

@@ -341,29 +341,34 @@ def _mean(xs):
 
 def homogeneous_start(model: HierarchicalTransfer, data: ImpulseData, train, config: FitConfig,
                       steps: int) -> list[float]:
-    """Fit the maps as one homogeneous material first (``model.init = "homogeneous"``, opt-in).
+    """Fit the maps as one homogeneous material first (``model.init = "homogeneous"``, default).
 
-    Adam on the physical parameters only (the learned corrections stay at zero), each step's maps
-    projected onto their per-channel mean (log space): the homogeneous model, fitted inside the
-    full one, with the data term alone (constant maps pay no smoothness). The full fit then starts
-    from the best single material instead of the preset: on a veined plate this lowers the
-    maps' held-out error beyond 2 mm from 0.524 to 0.385 (README). Returns the loss per step.
+    Adam on one ``log sigma_a``, ``log sigma_s'`` per channel and ``eta`` (the learned
+    corrections stay at zero), written into every texel of the maps before each step: the
+    homogeneous model (``model.homogeneous = true``) fitted inside the full one, with the same
+    gradient (the per-texel gradients summed over texels, as the chain rule through the
+    broadcast gives) and the data term alone (constant maps pay no smoothness). The full fit
+    then starts from the best single material instead of the preset, and the validation
+    selection can fall back to it. Returns the loss per step.
     """
     cfg, o = config, config.optim
     dev = model.prior.log_sigma_a.device
     p = model.prior
-    params = [q for q in model.physical_parameters() if q.requires_grad]
-    opt = torch.optim.Adam(params, lr=o.lr * o.lr_maps_scale)
+    maps = [m for m in (p.log_sigma_a, p.log_sigma_s_prime) if m.requires_grad]
+    scalars = [torch.nn.Parameter(m.detach().mean(1, keepdim=True).clone()) for m in maps]
+    others = [q for q in model.physical_parameters()
+              if q.requires_grad and all(q is not m for m in maps)]
+    opt = torch.optim.Adam(scalars + others, lr=o.lr * o.lr_maps_scale)
     sched = dataclasses.replace(o, steps=steps, warmup_steps=min(o.warmup_steps, steps // 4))
     train_t = torch.as_tensor(list(train), dtype=torch.long)
 
-    def project():
-        for m in (p.log_sigma_a, p.log_sigma_s_prime):
-            m.copy_(m.mean(1, keepdim=True).expand_as(m))
+    def write_maps():
+        with torch.no_grad():
+            for m, a in zip(maps, scalars, strict=True):
+                m.copy_(a.expand_as(m))
 
     losses = []
-    with torch.no_grad():
-        project()
+    write_maps()
     for step in range(steps):
         for gr in opt.param_groups:
             gr["lr"] = o.lr * o.lr_maps_scale * _lr_factor(step, sched)
@@ -373,10 +378,14 @@ def homogeneous_start(model: HierarchicalTransfer, data: ImpulseData, train, con
                          data.sigma[sel].to(dev).to(pred.dtype), data.mask[sel].to(dev),
                          cfg.loss.form, cfg.loss.model_error_floor)
         opt.zero_grad(set_to_none=True)
+        for m in maps:
+            m.grad = None
         loss.backward()
+        for m, a in zip(maps, scalars, strict=True):
+            a.grad = m.grad.sum(1, keepdim=True)
+            m.grad = None
         opt.step()
-        with torch.no_grad():
-            project()
+        write_maps()
         losses.append(float(loss.detach()))
     return losses
 
