@@ -6,14 +6,19 @@ returning an exit status). Modules are discovered automatically, so adding a sub
 no shared file.
 
 Errors the user can fix (bad arguments, bad files) are raised as ``CLIError`` or ``ValueError`` and
-printed as one line ``torchsss <cmd>: error: ...`` with exit status 2, never as a traceback.
+printed as one line ``torchsss <cmd>: error: ...`` with exit status 2, never as a traceback; so are
+argument-parsing errors. A full disk (``DiskFullError``, or any error caused by ``ENOSPC``) is one
+line with exit status 1. Outputs follow one policy (``torchsss.cli._outputs``, docs/cli.md): an
+existing output is refused unless ``--overwrite``.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import json
+import os
 import pkgutil
 import sys
 
@@ -21,7 +26,42 @@ from torchsss._cli_errors import report_error
 
 
 class CLIError(Exception):
-    """A user-facing error: printed as one line, exit status 2."""
+    """A user-facing error: printed as one line, exit status ``exit_code`` (2)."""
+
+    exit_code = 2
+
+
+class DiskFullError(CLIError):
+    """The disk filled while writing an output: one line naming the path, exit status 1."""
+
+    exit_code = 1
+
+
+# errno values that mean the file system has no room left (a quota counts as a full disk)
+DISK_FULL_ERRNOS = frozenset(e for e in (getattr(errno, "ENOSPC", None),
+                                         getattr(errno, "EDQUOT", None)) if e is not None)
+
+
+def disk_full_cause(exc: BaseException | None) -> OSError | None:
+    """The ``OSError`` with a disk-full errno in ``exc``'s cause/context chain, else ``None``.
+
+    Writers wrap it (``torch.save`` raises a ``RuntimeError`` whose context is the
+    ``OSError(ENOSPC)``; the ONNX exporter raises its own error type), so the chain is walked.
+    """
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, OSError) and exc.errno in DISK_FULL_ERRNOS:
+            return exc
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose usage errors are one line (``prog: error: ...``), exit 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def print_json(obj) -> None:
@@ -49,7 +89,7 @@ def _json_default(o):
 def build_parser() -> argparse.ArgumentParser:
     from torchsss import __version__
 
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="torchsss",
         description="Learned-plus-physical subsurface light transport for translucent objects.",
     )
@@ -72,7 +112,24 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         rc = args.func(args)
-    except (CLIError, ValueError, OSError, KeyError) as exc:
+        sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
+    except BrokenPipeError:
+        # the reader went away (`torchsss materials | head`): stop quietly, and point stdout at
+        # /dev/null so the interpreter's final flush does not complain either
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return 0
+    except (CLIError, ValueError, OSError, KeyError, RuntimeError) as exc:
+        if isinstance(exc, CLIError):
+            return report_error("torchsss", args.command, exc, code=exc.exit_code)
+        full = disk_full_cause(exc)
+        if full is not None:
+            where = f" writing {str(full.filename)!r}" if full.filename else ""
+            return report_error("torchsss", args.command,
+                                DiskFullError(f"no space left on device{where}"), code=1)
+        if isinstance(exc, RuntimeError):
+            raise  # a bug, not a user error: keep the traceback
         return report_error("torchsss", args.command, exc)
     except KeyboardInterrupt:
         print(f"torchsss {args.command}: interrupted", file=sys.stderr)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from torchsss.cli._outputs import add_overwrite, refuse_existing, writing
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -40,6 +42,7 @@ def register(subparsers) -> None:
                    "axis-projection charts, seconds on 100k faces), auto (fast from 50k faces)")
     p.add_argument("--compress", action="store_true", help="write a compressed .npz")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_overwrite(p)
     p.set_defaults(func=run)
 
 
@@ -48,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
     from torchsss.geometry.atlas import build_atlas, write_preview
     from torchsss.geometry.mesh import builtin, check_mesh, load_mesh
 
+    refuse_existing(args, ("--out", args.out), ("--preview", args.preview))
     if args.mesh.startswith("builtin:"):
         mesh = builtin(args.mesh.split(":", 1)[1], size_mm=args.size_mm, n_faces=args.faces)
         _, report = check_mesh(mesh, args.mesh)
@@ -56,9 +60,11 @@ def run(args: argparse.Namespace) -> int:
     atlas = build_atlas(mesh, args.texels_per_mm, padding=args.padding,
                         resolution=args.resolution, use_mesh_uv=not args.no_mesh_uv,
                         method=args.method)
-    atlas.save(args.out, compress=args.compress)
+    with writing(args.out):
+        atlas.save(args.out, compress=args.compress)
     if args.preview:
-        write_preview(atlas, args.preview)
+        with writing(args.preview):
+            write_preview(atlas, args.preview)
     summary = {
         "out": args.out,
         "preview": args.preview,

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 from torchsss.cli import print_json
+from torchsss.cli._outputs import add_overwrite, refuse_existing, replacing
 
 
 def run(args) -> int:
     from torchsss.demo import run_demo
 
-    metrics = run_demo(args.out, quick=args.quick, progress=not args.quiet)
+    refuse_existing(args, ("--out", args.out))
+    with replacing(args.overwrite, args.out):
+        metrics = run_demo(args.out, quick=args.quick, progress=not args.quiet)
     if args.json:
         print_json(metrics)
     else:
@@ -29,9 +32,10 @@ def register(sub) -> None:
         "known truth, fit the hierarchical transfer model, export it to ONNX (verified in "
         "onnxruntime), relight it in onnxruntime against the ground-truth simulator, and write "
         "report.png/html + metrics.json. Full run under 10 min on 2 cores; --quick under 2.")
-    p.add_argument("--out", default="demo_out", help="output folder (empty or absent; default "
-                   "demo_out)")
+    p.add_argument("--out", default="demo_out", help="output folder (empty or absent, or "
+                   "--overwrite; default demo_out)")
     p.add_argument("--quick", action="store_true", help="lower resolution, fewer steps")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.add_argument("--json", action="store_true", help="print metrics.json")
+    add_overwrite(p)
     p.set_defaults(func=run)

@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from torchsss.cli import DiskFullError
+from torchsss.cli._outputs import add_overwrite, refuse_existing, replacing, staged_dir, writing
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -18,7 +21,9 @@ def register(subparsers) -> None:
             "'.split.json', the evaluation report (PNG + JSON) to OUT's stem + '_report/'. "
             "Progress (loss, held-out relative L2 error) goes to stderr. Checkpoints are "
             "written atomically every checkpoint_every steps; --resume continues a killed run "
-            "to the same result. FIT.toml holds any subset of the config keys (docs/transfer.md);"
+            "to the same result; an existing OUT or report folder is refused unless --resume or "
+            "--overwrite (the old files are replaced only when the new fit is done). FIT.toml "
+            "holds any subset of the config keys (docs/transfer.md);"
             " unknown keys are an error."
         ),
     )
@@ -27,6 +32,7 @@ def register(subparsers) -> None:
     p.add_argument("--config", metavar="FIT.toml", help="fit configuration (TOML)")
     p.add_argument("--resume", action="store_true",
                    help="continue from the checkpoint OUT (same config and data)")
+    add_overwrite(p)
     p.add_argument("--report", metavar="DIR", default=None,
                    help="report folder (default: OUT's stem + '_report')")
     p.add_argument("--no-report", action="store_true", help="skip the evaluation report")
@@ -36,14 +42,15 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import sys
-
-    from torchsss.cli import CLIError, print_json
+    from torchsss.cli import CLIError
     from torchsss.fit import fit_dataset, load_config, split_path
     from torchsss.fit.report import write_report
 
     out = Path(args.out)
     data = Path(args.data)
+    if args.resume and args.overwrite:
+        raise CLIError("--resume continues the checkpoint --out and --overwrite replaces it; "
+                       "pass one of them")
     if not (data / "manifest.json").is_file():
         raise CLIError(f"--data must be an impulse dataset folder with a manifest.json; got "
                        f"{str(data)!r}")
@@ -51,9 +58,54 @@ def run(args: argparse.Namespace) -> int:
     report = None
     if not args.no_report:
         report = Path(args.report) if args.report else out.with_name(out.stem + "_report")
-    res = fit_dataset(data, out, cfg, resume=args.resume, progress=not args.quiet)
-    if report is not None:
-        write_report(res, res.data, report, dataset=res.dataset)
+    if not (args.resume or args.overwrite):
+        if out.exists():
+            raise CLIError(f"--out {str(out)!r} exists; pass --resume to continue it or "
+                           f"--overwrite to replace it")
+        # a resumed run rewrites its own report; a new one refuses someone else's
+        refuse_existing(args, ("--report", report))
+    with replacing(args.overwrite, out, split_path(out), report):
+        try:
+            with writing(out):
+                res = fit_dataset(data, out, cfg, resume=args.resume, progress=not args.quiet)
+        except BaseException as exc:
+            if not args.resume and not out.exists():
+                split_path(out).unlink(missing_ok=True)  # a split of no checkpoint
+            if isinstance(exc, DiskFullError):
+                left = ("the previous files are kept as they were" if args.overwrite
+                        else _what_is_left(out))
+                raise DiskFullError(f"{exc}; {left}") from exc.__cause__
+            raise
+        if report is not None:
+            try:
+                with writing(report), staged_dir(report) as tmp:
+                    write_report(res, res.data, tmp, dataset=res.dataset)
+            except DiskFullError as exc:
+                raise DiskFullError(f"{exc}; the checkpoint {str(out)!r} is complete (run again "
+                                    "with --resume to write the report)") from exc.__cause__
+    return _summary(args, res, out, report)
+
+
+def _what_is_left(out: Path) -> str:
+    """What a fit stopped by a full disk leaves: its last complete checkpoint, or nothing."""
+    if not out.is_file():
+        return "nothing was written"
+    try:
+        from torchsss.fit import read_checkpoint
+
+        step = f" (step {int(read_checkpoint(out)['step'])})"
+    except Exception:  # the checkpoint is complete (atomic) but reading it is not essential
+        step = ""
+    return (f"the last checkpoint {str(out)!r}{step} is kept: free space and run again with "
+            "--resume")
+
+
+def _summary(args, res, out: Path, report) -> int:
+    import sys
+
+    from torchsss.cli import print_json
+    from torchsss.fit import split_path
+
     hold = res.holdout_eval
 
     def mean(xs):

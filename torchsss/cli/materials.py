@@ -44,17 +44,19 @@ def run(args) -> int:
         return " ".join(fmt.format(x) if x is not None else "     inf" for x in xs)
 
     print(f"{'name':26s} {'kind':11s} {'eta':>4s}  {'sigma_s_prime [1/mm] R G B':29s} "
-          f"{'sigma_a [1/mm] R G B':29s} {'R_d total R G B':20s} l_d [mm] R G B")
+          f"{'sigma_a [1/mm] R G B':29s} {'alpha_prime R G B':23s} {'R_d total R G B':20s} "
+          f"l_d [mm] R G B")
     for r in rows:
         print(
             f"{r['name']:26s} {r['kind']:11s} {r['eta']:4.2f}  "
             f"{f3(r['sigma_s_prime_mm'], '{:9.4g}'):29s} {f3(r['sigma_a_mm'], '{:9.4g}'):29s} "
+            f"{f3(r['alpha_prime'], '{:7.5f}'):23s} "
             f"{f3(r['total_diffuse_reflectance'], '{:6.4f}'):20s} "
             f"{f3(r['diffuse_mfp_mm'], '{:8.3g}')}"
         )
-    print("\nR_d total: classical dipole closed form (Jensen and Buhler 2002); "
-          "l_d = 1/sigma_tr. 'absorbing': alpha' < 0.5 in every channel, outside the dipole's "
-          "regime.")
+    print("\nalpha_prime: reduced albedo sigma_s' / (sigma_a + sigma_s'). R_d total: classical "
+          "dipole closed form (Jensen and Buhler 2002); l_d = 1/sigma_tr. 'absorbing': "
+          "alpha' < 0.5 in every channel, outside the dipole's regime.")
     return 0
 
 

@@ -7,6 +7,7 @@ import math
 import numpy as np
 
 from torchsss.cli import CLIError, print_json
+from torchsss.cli._outputs import add_overwrite, refuse_existing, writing
 
 
 def _positive(name, v, allow_zero=False):
@@ -63,6 +64,7 @@ def run(args) -> int:
 
     from torchsss.physics import montecarlo as mc
 
+    refuse_existing(args, ("--out", args.out), ("--plot", args.plot))
     for name, v, z in (("--sigma-a", args.sigma_a, True), ("--sigma-s", args.sigma_s, True)):
         _positive(name, v, allow_zero=z)
     if args.sigma_a + args.sigma_s <= 0:
@@ -101,9 +103,11 @@ def run(args) -> int:
     else:
         res = mc.simulate_slab(args.sigma_a, args.sigma_s, args.g, args.eta, args.thickness,
                                args.photons, **kw)
-    res.save(args.out)
+    with writing(args.out):
+        res.save(args.out)
     if args.plot:
-        plot_profile(args.plot, res)
+        with writing(args.plot):
+            plot_profile(args.plot, res)
     summary = {
         "out": str(args.out), "photons": res.photons, "R_specular": res.R_specular,
         "R_total": res.R_total, "R_total_stderr": res.R_total_stderr,
@@ -161,4 +165,5 @@ def register(subparsers) -> None:
     p.add_argument("--plot", default=None, help="also draw R(r) with dipole models to this PNG")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
+    add_overwrite(p)
     p.set_defaults(func=run)

@@ -7,6 +7,7 @@ import math
 import torch
 
 from torchsss.cli import CLIError, print_json
+from torchsss.cli._outputs import add_overwrite, refuse_existing, writing
 
 
 def _radii(r_max: float, n: int) -> torch.Tensor:
@@ -16,6 +17,7 @@ def _radii(r_max: float, n: int) -> torch.Tensor:
 def run(args) -> int:
     from torchsss.physics import dipole, materials
 
+    refuse_existing(args, ("--out", args.out))
     try:
         mat = materials.get(args.material)
     except ValueError as exc:
@@ -53,7 +55,7 @@ def run(args) -> int:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
         fig.tight_layout()
-        with atomic_write(args.out, "wb", suffix=".png") as f:
+        with writing(args.out), atomic_write(args.out, "wb", suffix=".png") as f:
             fig.savefig(f, format="png")
         plt.close(fig)
 
@@ -89,4 +91,5 @@ def register(sub) -> None:
     p.add_argument("--r-max", type=float, default=20.0, help="largest radius plotted [mm]")
     p.add_argument("--out", default=None, help="PNG file to write")
     p.add_argument("--json", action="store_true", help="print the table as JSON")
+    add_overwrite(p)
     p.set_defaults(func=run)

@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 
 from torchsss.cli import CLIError, print_json
+from torchsss.cli._outputs import add_overwrite, refuse_existing, staged_dir, writing
+
+# the largest image side [px]: the camera view casts one ray per pixel and keeps a few float
+# arrays per pixel (4096 x 4096 is ~17 M rays, a few GB)
+MAX_SIZE_PX = 4096
 
 
 def _light(args, atlas, channels):
@@ -34,6 +40,7 @@ def run(args) -> int:
     from torchsss import render as R
     from torchsss.io.files import sha256_file
 
+    refuse_existing(args, ("--out", args.out))
     try:
         model = R.OnnxTransfer(args.model, threads=args.threads)
     except ValueError as exc:
@@ -63,6 +70,7 @@ def run(args) -> int:
     camera = R.default_camera(atlas, w, h)
     if args.camera_pos:
         camera = R.Camera(tuple(args.camera_pos), camera.look_at_mm, camera.fov_deg, w, h)
+    # steps: illuminate, model, render (+ orbit), then the files moved into place
     bar = tqdm(total=5 if args.frames else 4, desc="relight", file=sys.stderr,
                disable=args.quiet)
 
@@ -70,26 +78,34 @@ def run(args) -> int:
         bar.set_postfix_str(msg)
         bar.update(1)
 
-    res = R.relight(model, atlas, light, args.out, camera=camera, eta=eta, frames=args.frames,
-                    shadows=not args.no_shadows, progress=step)
-    bar.close()
+    # written into a hidden sibling folder renamed to --out at the end: a full disk, an error
+    # or Ctrl-C leaves no half-written --out (and an --overwrite'n one as it was)
+    try:
+        with writing(args.out), staged_dir(args.out) as tmp:
+            res = R.relight(model, atlas, light, tmp, camera=camera, eta=eta,
+                            frames=args.frames, shadows=not args.no_shadows, progress=step)
+        step("written")
+    finally:
+        bar.close()
     if args.json:
         print_json(res)
     else:
         print(f"wrote {args.out}/image.png, image.exr, exitance.exr, flux.exr"
               + (", orbit.gif" if args.frames else "") + ", relight.json "
-              f"(flux entering {sum(res['flux_entering_w']):.4g} W, model "
+              f"({R.flux_summary(res)}, model "
               f"{res['timings_s']['model_s'] * 1e3:.1f} ms)")
     return 0
 
 
 def _size(s: str):
+    """``--size WxH``: a usage error (one line, exit 2) unless 1 <= W, H <= MAX_SIZE_PX."""
     try:
         w, h = (int(v) for v in s.lower().split("x"))
     except ValueError:
-        raise CLIError(f"--size must be WxH (e.g. 256x256); got {s!r}") from None
-    if w < 1 or h < 1:
-        raise CLIError(f"--size must be positive; got {s!r}")
+        raise argparse.ArgumentTypeError(f"must be WxH pixels (e.g. 256x256); got {s!r}") from None
+    if not (1 <= w <= MAX_SIZE_PX and 1 <= h <= MAX_SIZE_PX):
+        raise argparse.ArgumentTypeError(f"width and height must lie in [1, {MAX_SIZE_PX}] "
+                                         f"pixels; got {s!r}")
     return w, h
 
 
@@ -122,7 +138,8 @@ def register(sub) -> None:
                    help="projector pattern: checker:N, stripes:N, dots:N or an image file")
     p.add_argument("--fov-deg", type=float, default=30.0, help="projector field of view [deg]")
     p.add_argument("--eta", type=float, help="index of refraction (default: the sidecar's)")
-    p.add_argument("--size", type=_size, default=(256, 256), help="image WxH (default 256x256)")
+    p.add_argument("--size", type=_size, default=(256, 256),
+                   help=f"image WxH pixels, each at most {MAX_SIZE_PX} (default 256x256)")
     p.add_argument("--camera-pos", type=float, nargs=3, metavar=("X", "Y", "Z"),
                    help="camera position [mm] (default: framing the object)")
     p.add_argument("--frames", type=int, default=0,
@@ -131,7 +148,9 @@ def register(sub) -> None:
     p.add_argument("--allow-other-mesh", action="store_true",
                    help="use a mesh whose hash differs from the sidecar's")
     p.add_argument("--threads", type=int, help="onnxruntime intra-op threads")
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", required=True, help="output folder (absent or empty, or "
+                   "--overwrite; written whole or not at all)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print relight.json")
+    add_overwrite(p)
     p.set_defaults(func=run)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from torchsss.cli._outputs import add_overwrite, replacing
+
 
 def _floats(text: str) -> list[float]:
     try:
@@ -37,7 +39,8 @@ def register(subparsers) -> None:
                    help="material field preset (default marble-veined); 'list' prints them")
     p.add_argument("--impulses", type=int, default=64, metavar="N",
                    help="laser hits per wavelength (default 64)")
-    p.add_argument("--out", metavar="DIR", help="dataset folder (created, or resumed)")
+    p.add_argument("--out", metavar="DIR", help="dataset folder (created, or resumed when it "
+                   "holds the same simulation; --overwrite starts it afresh)")
     p.add_argument("--seed", type=int, default=0, help="seed of field, hits and noise (default 0)")
     p.add_argument("--size-mm", type=float, default=30.0,
                    help="largest extent of a built-in object [mm] (default 30)")
@@ -70,6 +73,7 @@ def register(subparsers) -> None:
     p.add_argument("--no-preview", action="store_true", help="skip preview.png")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_overwrite(p)
     p.set_defaults(func=run)
 
 
@@ -90,14 +94,13 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"--workers must be >= 1; got {args.workers}")
     cam = HDRCamera(full_well_e=args.full_well, dynamic_range=args.dynamic_range,
                     headroom=args.headroom)
-    summary = simulate_dataset(
-        args.out, object=args.object, material=args.material, impulses=args.impulses,
-        seed=args.seed, size_mm=args.size_mm, n_faces=args.faces, mesh_scale=args.scale,
-        voxel_mm=args.voxel_mm, texels_per_mm=args.texels_per_mm,
-        wavelengths_nm=args.wavelengths, flux_w=args.flux_w, camera=cam,
-        preview=not args.no_preview, progress=not args.quiet, workers=args.workers,
-        near_field=args.near_field,
-    )
+    try:
+        with replacing(args.overwrite, args.out):
+            summary = _simulate(args, cam, simulate_dataset)
+    except ValueError as exc:
+        if "out_dir must be empty" in str(exc):  # name the way out the CLI offers
+            raise CLIError(f"{exc}; pass --overwrite to start afresh") from None
+        raise
     if args.json:
         print_json(summary)
     else:
@@ -108,3 +111,14 @@ def run(args: argparse.Namespace) -> int:
               f"({summary['valid_texels']} valid, {summary['visible_texels']} visible), "
               f"{summary['voxels']} voxels, {t['total_s']:.1f} s")
     return 0
+
+
+def _simulate(args, cam, simulate_dataset):
+    return simulate_dataset(
+        args.out, object=args.object, material=args.material, impulses=args.impulses,
+        seed=args.seed, size_mm=args.size_mm, n_faces=args.faces, mesh_scale=args.scale,
+        voxel_mm=args.voxel_mm, texels_per_mm=args.texels_per_mm,
+        wavelengths_nm=args.wavelengths, flux_w=args.flux_w, camera=cam,
+        preview=not args.no_preview, progress=not args.quiet, workers=args.workers,
+        near_field=args.near_field,
+    )

@@ -52,16 +52,36 @@ def export_checkpoint(ckpt_path, out, *, mesh=None, atlas=None, tol=None, opset=
     mesh = Path(mesh) if mesh is not None and Path(mesh).is_file() else None
     atlas = Path(atlas) if atlas is not None and Path(atlas).is_file() else None
     out = Path(out)
-    if copy_assets:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        if mesh is not None:
-            dst = out.with_name(f"{out.stem}.mesh{mesh.suffix}")
-            shutil.copyfile(mesh, dst)
-            mesh = dst
-        if atlas is not None:
-            dst = out.with_name(f"{out.stem}.atlas.npz")
-            shutil.copyfile(atlas, dst)
-            atlas = dst
+    copied = []  # assets this call created (none there before): removed if the export fails
+    try:
+        if copy_assets:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            if mesh is not None:
+                mesh = _copy_atomic(mesh, out.with_name(f"{out.stem}.mesh{mesh.suffix}"), copied)
+            if atlas is not None:
+                atlas = _copy_atomic(atlas, out.with_name(f"{out.stem}.atlas.npz"), copied)
+        return _export(model, ckpt, ckpt_path, out, mesh, atlas, data, tol, opset, fold, say)
+    except BaseException:
+        for p in copied:
+            p.unlink(missing_ok=True)
+        raise
+
+
+def _copy_atomic(src: Path, dst: Path, copied: list) -> Path:
+    """Copy ``src`` to ``dst`` through a temporary file (a full disk leaves no partial copy)."""
+    from torchsss.io.files import atomic_path
+
+    if dst.resolve() == src.resolve():
+        return dst
+    new = not dst.exists()
+    with atomic_path(dst) as tmp:
+        shutil.copyfile(src, tmp)
+    if new:
+        copied.append(dst)
+    return dst
+
+
+def _export(model, ckpt, ckpt_path, out, mesh, atlas, data, tol, opset, fold, say):
     say(f"exporting {ckpt_path} ({model.channels} channels, {model.texture_size[0]}x"
         f"{model.texture_size[1]} texels)")
     kw = {}

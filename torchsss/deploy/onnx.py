@@ -32,7 +32,9 @@ from __future__ import annotations
 import contextlib
 import copy
 import datetime as _dt
+import errno
 import io
+import logging
 import os
 import shutil
 import tempfile
@@ -233,9 +235,44 @@ def _resolve_shape(model, example_input, texture_size, channels) -> tuple[int, i
     return int(channels), H, W
 
 
+# errno values of a full file system (a quota counts as full)
+_DISK_FULL = frozenset(e for e in (getattr(errno, "ENOSPC", None), getattr(errno, "EDQUOT", None))
+                       if e is not None)
+# the dynamo exporter's op registry logs one warning per torchvision op when torchvision (which
+# torchsss does not use) is not installed; only those records are dropped
+_REGISTRY_LOGGER = "torch.onnx._internal.exporter._registration"
+
+
+def _no_torchvision_notice(record: logging.LogRecord) -> bool:
+    return not str(record.msg).startswith("torchvision is not installed")
+
+
+def _disk_full_cause(exc: BaseException | None) -> OSError | None:
+    """The disk-full ``OSError`` in ``exc``'s cause/context chain (exporters wrap it), or None."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, OSError) and exc.errno in _DISK_FULL:
+            return exc
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
 def _export_graph(model, x, path: str, opset: int, exporter: str) -> list[str]:
-    """Run the exporter; returns the warnings it raised (as text)."""
+    """Run the exporter; returns the warnings it raised (as text).
+
+    A full disk while the exporter writes ``path`` is re-raised as ``OSError(ENOSPC, ..., path)``
+    (the exporter reports it as a conversion failure otherwise)."""
     log = io.StringIO()
+    reg_log = logging.getLogger(_REGISTRY_LOGGER)
+    reg_log.addFilter(_no_torchvision_notice)
+    try:
+        return _run_exporter(model, x, path, opset, exporter, log)
+    finally:
+        reg_log.removeFilter(_no_torchvision_notice)
+
+
+def _run_exporter(model, x, path: str, opset: int, exporter: str, log) -> list[str]:
     with warnings.catch_warnings(record=True) as caught, contextlib.redirect_stdout(log):
         warnings.simplefilter("always")
         try:
@@ -251,6 +288,10 @@ def _export_graph(model, x, path: str, opset: int, exporter: str) -> list[str]:
                                   dynamic_axes={INPUT_NAME: {0: "batch"},
                                                 OUTPUT_NAME: {0: "batch"}})
         except Exception as exc:
+            full = _disk_full_cause(exc)
+            if full is not None:
+                raise OSError(full.errno, full.strerror or os.strerror(full.errno),
+                              path) from exc
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             cause = exc.__cause__
             detail = f" (cause: {type(cause).__name__}: {str(cause).splitlines()[0][:300]})" \

@@ -20,14 +20,23 @@ __all__ = ["ort_session", "run_onnx"]
 
 def ort_session(path, threads: int | None = None):
     """An onnxruntime ``InferenceSession`` on the CPU provider (``threads``: intra-op threads;
-    default: onnxruntime's choice)."""
+    default: onnxruntime's choice). A file onnxruntime cannot load (truncated, not ONNX) raises
+    ``TorchSSSValueError`` naming it."""
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
     if threads:
         opts.intra_op_num_threads = int(threads)
     opts.log_severity_level = 3
-    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+    try:
+        return ort.InferenceSession(str(path), sess_options=opts,
+                                    providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime's pybind errors (InvalidProtobuf, Fail, ...)
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise TorchSSSValueError(
+            f"ort_session(): path must be a complete ONNX model that onnxruntime can load; "
+            f"{str(path)!r} is not ({type(exc).__name__}: {first[:200]}); export it again"
+        ) from None
 
 
 def run_onnx(session, E) -> np.ndarray:

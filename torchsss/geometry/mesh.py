@@ -214,6 +214,29 @@ def check_mesh(mesh, source: str = "mesh", *, allow_nonmanifold: bool = False, f
     return m, report
 
 
+# text-only mesh formats: a file that is not UTF-8 is read as Latin-1 (every byte is a character;
+# a stray byte sits in a comment or a name far more often than in a number)
+_TEXT_FORMATS = (".obj", ".off")
+
+
+def _load_file(trimesh, p: Path):
+    """``trimesh.load`` of a file; a text format that is not UTF-8 is decoded as Latin-1 first
+    (trimesh would ask charset_normalizer, an optional dependency, to guess the encoding)."""
+    if p.suffix.lower() in _TEXT_FORMATS:
+        raw = p.read_bytes()
+        try:
+            raw.decode("utf-8")
+        except UnicodeDecodeError:
+            import io
+
+            from trimesh.resolvers import FilePathResolver
+
+            text = raw.decode("latin-1").encode("utf-8")
+            return trimesh.load(io.BytesIO(text), file_type=p.suffix.lower().lstrip("."),
+                                resolver=FilePathResolver(str(p)), force="mesh", process=False)
+    return trimesh.load(str(p), force="mesh", process=False)
+
+
 def load_mesh(path, scale: float = 1.0, *, allow_nonmanifold: bool = False):
     """Load a mesh file (OBJ, PLY, STL, GLB/glTF, OFF) in mm, validated and repaired.
 
@@ -236,7 +259,11 @@ def load_mesh(path, scale: float = 1.0, *, allow_nonmanifold: bool = False):
     if not p.is_file():
         raise MeshError(f"{fn}(): path must name an existing mesh file; got {str(path)!r}")
     try:
-        loaded = trimesh.load(str(p), force="mesh", process=False)
+        loaded = _load_file(trimesh, p)
+    except ImportError:  # trimesh's optional text-encoding guesser (charset_normalizer)
+        raise MeshError(f"{fn}(): could not read {str(path)!r} as a mesh: not a valid "
+                        f"{p.suffix.lstrip('.').upper() or 'mesh'} file (its text is not "
+                        f"UTF-8)") from None
     except Exception as exc:  # trimesh raises many types for bad files
         raise MeshError(f"{fn}(): could not read {str(path)!r} as a mesh: "
                         f"{type(exc).__name__}: {exc}") from None

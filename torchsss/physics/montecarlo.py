@@ -483,7 +483,9 @@ def _simulate(fn, sigma_a, sigma_s, g, eta, thickness, photons, r_edges, theta, 
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=photons, unit="photon", unit_scale=True, desc="mc", leave=False)
+        # leave=True: the bar's last line shows the finished total (leave=False erased it,
+        # so the last frame a terminal had drawn, e.g. 59%, was what remained)
+        bar = tqdm(total=photons, unit="photon", unit_scale=True, desc="mc", leave=True)
     done_reported = 0
     check_every = max(1, 16 // k)
     it = 0
