@@ -148,3 +148,51 @@ def test_quick_demo_error_bounds(tmp_path):
     assert m["relight_rel_l2"] < 0.17
     assert m["heldout_rel_l2"] < 1.05 * m["baseline_homogeneous_rel_l2"]
     assert m["onnx_max_rel_err"] <= 1e-5
+
+
+def test_report_error_panels_have_their_colour_scale(tmp_path, monkeypatch):
+    """Each error panel of report.png carries a colour bar of the error PNG's own scale (magma,
+    clamped to [0, 1], |relit - truth| / max truth), and no text of the figure collides."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from PIL import Image
+    from test_fit_report import collisions
+
+    from torchsss.demo import _report
+
+    lights = ["point", "laser"]
+    (tmp_path / "relight").mkdir()
+    for name in lights:
+        for f in ("truth_image", "image", "error"):
+            Image.new("RGB", (40, 40), (90, 30, 60)).save(tmp_path / "relight" / f"{name}_{f}.png")
+    metrics = {"relight": {n: {"texture_rel_l2": 0.3, "image_rel_l2": 0.2} for n in lights},
+               "heldout_rel_l2": 0.31, "baseline_homogeneous_rel_l2": 0.32,
+               "relight_rel_l2": 0.13, "onnx_max_rel_err": 1e-7, "texture_size": [38, 55],
+               "n_train": 10, "n_heldout": 2}
+    hist = {"step": [1, 2, 3], "loss": [0.5, 0.3, 0.2], "eval_step": [2],
+            "holdout_truth_rel_l2": [0.4]}
+    figs = []
+    close = plt.close
+    monkeypatch.setattr(plt, "close", figs.append)  # kept open to be measured
+    _report(tmp_path, metrics, hist, {"step": [1, 2], "loss": [0.4, 0.3]}, lights)
+    (fig,) = figs
+    assert (tmp_path / "report.png").is_file()
+    every_axes = [*fig.axes, *(c for a in fig.axes for c in a.child_axes)]
+    bars = [a._colorbar for a in every_axes if hasattr(a, "_colorbar")]
+    assert len(bars) == len(lights)
+    for cb in bars:
+        assert cb.cmap.name == "magma"
+        assert (cb.norm.vmin, cb.norm.vmax) == (0.0, 1.0)
+        assert cb.ax.get_ylabel() == "|relit - truth| / max truth"
+    # each bar sits beside an error panel
+    error_axes = [a for a in fig.axes if a.get_title().endswith("|relit - truth| / max truth")]
+    assert len(error_axes) == len(lights)
+    r = fig.canvas.get_renderer()
+    for cb, a in zip(bars, error_axes, strict=True):
+        bb, ba = cb.ax.get_window_extent(r), a.get_window_extent(r)
+        assert ba.x1 <= bb.x0 < ba.x1 + 0.2 * ba.width
+        assert bb.y0 < (ba.y0 + ba.y1) / 2 < bb.y1
+    assert collisions(fig) == []
+    close(fig)

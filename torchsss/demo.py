@@ -234,20 +234,30 @@ def _report(out: Path, metrics: dict, hist: dict, hist_h: dict, lights: list[str
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
     from PIL import Image
 
     from torchsss.io.files import atomic_write
 
     rel = out / "relight"
     rows = len(lights) + 1
-    fig, ax = plt.subplots(rows, 3, figsize=(11, 3.4 * rows), squeeze=False)
+    fig, ax = plt.subplots(rows, 3, figsize=(11, 3.4 * rows), squeeze=False,
+                           layout="constrained")
+    err_label = "|relit - truth| / max truth"
+    # the scale of the error PNGs: relight writes them with magma, clamped to [0, 1]
+    err_scale = ScalarMappable(norm=Normalize(0.0, 1.0), cmap="magma")
     for i, name in enumerate(lights):
         for j, (f, title) in enumerate(((f"{name}_truth_image.png", "truth (simulator)"),
                                         (f"{name}_image.png", "relit (ONNX model)"),
-                                        (f"{name}_error.png", "|relit - truth| / max truth"))):
+                                        (f"{name}_error.png", err_label))):
             ax[i, j].imshow(np.asarray(Image.open(rel / f)))
             ax[i, j].set_axis_off()
             ax[i, j].set_title(f"{name}: {title}", fontsize=9)
+        # an inset bar hugs the (aspect-locked) image, where a stolen-space bar drifts away
+        cb = fig.colorbar(err_scale, cax=ax[i, 2].inset_axes([1.03, 0.0, 0.05, 1.0]))
+        cb.set_label(err_label, fontsize=8)
+        cb.ax.tick_params(labelsize=8)
         r = metrics["relight"][name]
         ax[i, 2].text(0.02, 0.02, f"texture rel L2 {r['texture_rel_l2']:.3f}\nimage rel L2 "
                       f"{r['image_rel_l2']:.3f}", transform=ax[i, 2].transAxes, color="w",
@@ -280,7 +290,6 @@ def _report(out: Path, metrics: dict, hist: dict, hist_h: dict, lights: list[str
         f"{metrics['n_train']} train / {metrics['n_heldout']} held-out impulses",
     ])
     a.text(0.0, 0.5, txt, family="monospace", fontsize=8.5, va="center")
-    fig.tight_layout()
     with atomic_write(out / "report.png", "wb") as fh:
         fig.savefig(fh, format="png", dpi=90)
     plt.close(fig)

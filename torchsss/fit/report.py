@@ -94,6 +94,53 @@ def _stats(xs) -> dict:
             "n": int(a.size)}
 
 
+def _tick_label(v: float, _pos=None) -> str:
+    """A short tick label: ``0.05``, ``1.25``, else ``3x10^-5`` in mathtext."""
+    if v == 0 or 1e-3 <= abs(v) < 1e4:
+        return f"{v:.3g}"
+    m, e = f"{v:.0e}".split("e")
+    return rf"${m}\times10^{{{int(e)}}}$" if m != "1" else rf"$10^{{{int(e)}}}$"
+
+
+def _log_ticks(ax, axis: str = "y") -> None:
+    """Tick a log ``axis`` of ``ax`` so that its labels cannot collide (matplotlib labels every
+    minor tick of a short view, ``4x10^-2 5x10^-2 ...``, which overlap on a small axes): under a
+    decade of view three plain ticks, under 2.5 decades ticks at 1 and 3 per decade, else at
+    most six labelled powers of ten; minor ticks unlabelled. Call after plotting (the view
+    decides)."""
+    from matplotlib import ticker
+
+    a = ax.yaxis if axis == "y" else ax.xaxis
+    lo, hi = sorted(ax.get_ylim() if axis == "y" else ax.get_xlim())
+    decades = np.log10(hi / lo) if lo > 0 else np.inf
+    if decades < 1:
+        a.set_major_locator(ticker.MaxNLocator(nbins=3))
+        a.set_minor_locator(ticker.NullLocator())
+        a.set_major_formatter(ticker.FuncFormatter(_tick_label))
+    elif decades < 2.5:
+        a.set_major_locator(ticker.LogLocator(subs=(1.0, 3.0)))
+        a.set_major_formatter(ticker.FuncFormatter(_tick_label))
+    else:
+        a.set_major_locator(ticker.LogLocator(numticks=6))
+        a.set_major_formatter(ticker.LogFormatterSciNotation())
+    a.set_minor_formatter(ticker.NullFormatter())
+
+
+def _colorbar(fig, im, ax, label: str, integer: bool = False):
+    """A colour bar beside ``ax`` (one axes or a list) with at most five ticks (whole numbers
+    when ``integer``); large or small values get a ``x10^n`` offset above the bar rather than
+    long labels."""
+    from matplotlib import ticker
+
+    cb = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03, label=label)
+    cb.locator = ticker.MaxNLocator(nbins=4, integer=integer)
+    fmt = ticker.ScalarFormatter(useMathText=True)
+    fmt.set_powerlimits((-2, 3))
+    cb.formatter = fmt
+    cb.update_ticks()
+    return cb
+
+
 def _save_fig(fig, path: Path) -> None:
     with atomic_write(path, "wb", suffix=".png") as f:
         fig.savefig(f, format="png", dpi=110, bbox_inches="tight")
@@ -140,7 +187,7 @@ def write_report(result, data, out_dir, dataset=None, max_hits: int = 3) -> dict
         doc["eta_truth"] = truth["eta"]
 
     # loss curve
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5), layout="constrained")
     if hist["loss"]:
         ax[0].semilogy(hist["step"], hist["loss"], lw=0.8, label="loss")
         ax[0].semilogy(hist["step"], hist["data_loss"], lw=0.8, label="data term")
@@ -155,6 +202,9 @@ def write_report(result, data, out_dir, dataset=None, max_hits: int = 3) -> dict
         ax[1].legend()
     ax[1].set_xlabel("step")
     ax[1].set_title("held-out relative L2")
+    for a in ax:
+        if a.get_yscale() == "log":
+            _log_ticks(a)
     _save_fig(fig, out / "loss.png")
     plt.close(fig)
 
@@ -167,7 +217,7 @@ def write_report(result, data, out_dir, dataset=None, max_hits: int = 3) -> dict
         pos = model.local.position.detach().cpu()
         ncol = 4 if data.truth is not None else 3
         fig, axes = plt.subplots(len(hits), ncol, figsize=(3.3 * ncol, 3.0 * len(hits)),
-                                 squeeze=False)
+                                 squeeze=False, layout="constrained")
         for r, i in enumerate(hits):
             obs = data.response[i].clone()
             obs[~data.mask[i]] = float("nan")
@@ -184,7 +234,8 @@ def write_report(result, data, out_dir, dataset=None, max_hits: int = 3) -> dict
                                        cmap="magma", interpolation="nearest")
                 axes[r, c].set_title(f"{data.ids[i]} {title}")
                 axes[r, c].axis("off")
-            fig.colorbar(im, ax=axes[r, c], fraction=0.046, label="log10 mm^-2")
+            # one bar for the row's texture panels, which share vmin / vmax
+            _colorbar(fig, im, list(axes[r, :len(panels)]), "log10 mm^-2", integer=True)
             d = (pos - pos[data.texel[i]]).norm(dim=1).numpy()
             a = axes[r, ncol - 1]
             m = data.mask[i].numpy()
@@ -199,6 +250,7 @@ def write_report(result, data, out_dir, dataset=None, max_hits: int = 3) -> dict
             a.set_xlabel("distance from hit [mm]")
             a.set_title("radial profile")
             a.legend(markerscale=5, fontsize=7)
+            _log_ticks(a)
         _save_fig(fig, out / "holdout_hits.png")
         plt.close(fig)
 
@@ -209,7 +261,8 @@ def write_report(result, data, out_dir, dataset=None, max_hits: int = 3) -> dict
     vi = model.valid_index.cpu().numpy()
     C = model.channels
     ncol = 3 if truth is not None else 1
-    fig, axes = plt.subplots(2 * C, ncol, figsize=(3.4 * ncol, 2.8 * 2 * C), squeeze=False)
+    fig, axes = plt.subplots(2 * C, ncol, figsize=(3.4 * ncol, 2.8 * 2 * C), squeeze=False,
+                             layout="constrained")
     for k, name in enumerate(("sigma_a", "sigma_s_prime")):
         for c in range(C):
             row = k * C + c
@@ -225,18 +278,20 @@ def write_report(result, data, out_dir, dataset=None, max_hits: int = 3) -> dict
                                            interpolation="nearest")
                 axes[row, col].set_title(f"{name} ch{c} {title}", fontsize=8)
                 axes[row, col].axis("off")
-            fig.colorbar(im, ax=axes[row, len(pairs) - 1], fraction=0.046, label="mm^-1")
+            _colorbar(fig, im, list(axes[row, :len(pairs)]), "mm^-1")
             if truth is not None:
                 a = axes[row, 2]
                 a.loglog(truth[name][c].numpy(), rec[name][c].numpy(), ".", ms=1, alpha=0.3)
                 a.plot([lo, hi], [lo, hi], "k-", lw=0.5)
                 r_ = doc["maps"]["all_valid_texels"][name]["pearson_log"][c]
                 a.set_title(f"recovered vs truth, r(log) = {r_:.3f}", fontsize=8)
+                _log_ticks(a, "x")
+                _log_ticks(a, "y")
     _save_fig(fig, out / "maps.png")
     plt.close(fig)
 
     # per-impulse errors
-    fig, ax = plt.subplots(figsize=(8, 3.2))
+    fig, ax = plt.subplots(figsize=(8, 3.2), layout="constrained")
     key = "rel_l2_truth" if data.truth is not None else "rel_l2_observed"
     for split, marker in (("train", "."), ("holdout", "o")):
         rows = [e for e in doc["per_impulse"] if e["split"] == split]
@@ -244,6 +299,7 @@ def write_report(result, data, out_dir, dataset=None, max_hits: int = 3) -> dict
     ax.set_xlabel("impulse (by split)")
     ax.set_ylabel(key.replace("_", " "))
     ax.legend()
+    _log_ticks(ax)
     _save_fig(fig, out / "per_impulse.png")
     plt.close(fig)
 
