@@ -128,6 +128,10 @@ def main(argv: list[str] | None = None) -> int:
             where = f" writing {str(full.filename)!r}" if full.filename else ""
             return report_error("torchsss", args.command,
                                 DiskFullError(f"no space left on device{where}"), code=1)
+        from torchsss.fit.distributed import RankFailure
+
+        if isinstance(exc, RankFailure):  # another torchrun rank died: exit 1, one line
+            return report_error("torchsss", args.command, exc, code=1)
         if isinstance(exc, RuntimeError):
             raise  # a bug, not a user error: keep the traceback
         return report_error("torchsss", args.command, exc)

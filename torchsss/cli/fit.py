@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 from torchsss.cli import DiskFullError
@@ -24,7 +25,9 @@ def register(subparsers) -> None:
             "to the same result; an existing OUT or report folder is refused unless --resume or "
             "--overwrite (the old files are replaced only when the new fit is done). FIT.toml "
             "holds any subset of the config keys (docs/transfer.md);"
-            " unknown keys are an error."
+            " unknown keys are an error. Under torchrun (torchrun --nproc-per-node N -m "
+            "torchsss fit ...) each step's impulses are split across the N processes and "
+            "their gradients summed: the same result as one process; rank 0 writes."
         ),
     )
     p.add_argument("--data", required=True, metavar="DIR", help="impulse dataset folder (v1)")
@@ -64,6 +67,11 @@ def run(args: argparse.Namespace) -> int:
                            f"--overwrite to replace it")
         # a resumed run rewrites its own report; a new one refuses someone else's
         refuse_existing(args, ("--report", report))
+    if int(os.environ.get("RANK", "0") or 0) != 0:
+        # under torchrun: ranks > 0 take their share of every step and write nothing (no
+        # checkpoint, split, report or summary: rank 0 does)
+        fit_dataset(data, out, cfg, resume=args.resume, progress=False)
+        return 0
     with replacing(args.overwrite, out, split_path(out), report):
         try:
             with writing(out):
@@ -71,6 +79,10 @@ def run(args: argparse.Namespace) -> int:
         except BaseException as exc:
             if not args.resume and not out.exists():
                 split_path(out).unlink(missing_ok=True)  # a split of no checkpoint
+            from torchsss.fit.distributed import RankFailure
+
+            if isinstance(exc, RankFailure):
+                raise RankFailure(f"{exc}; {_what_is_left(out, 'a rank failed')}") from None
             if isinstance(exc, DiskFullError):
                 left = ("the previous files are kept as they were" if args.overwrite
                         else _what_is_left(out))
@@ -86,8 +98,8 @@ def run(args: argparse.Namespace) -> int:
     return _summary(args, res, out, report)
 
 
-def _what_is_left(out: Path) -> str:
-    """What a fit stopped by a full disk leaves: its last complete checkpoint, or nothing."""
+def _what_is_left(out: Path, cause: str = "a full disk") -> str:
+    """What a fit stopped by ``cause`` leaves: its last complete checkpoint, or nothing."""
     if not out.is_file():
         return "nothing was written"
     try:
@@ -96,8 +108,9 @@ def _what_is_left(out: Path) -> str:
         step = f" (step {int(read_checkpoint(out)['step'])})"
     except Exception:  # the checkpoint is complete (atomic) but reading it is not essential
         step = ""
-    return (f"the last checkpoint {str(out)!r}{step} is kept: free space and run again with "
-            "--resume")
+    fix = "free space" if cause == "a full disk" else "fix the cause"
+    return (f"the last checkpoint {str(out)!r}{step} is kept: {fix} and run again with "
+            "--resume (with any number of ranks)")
 
 
 def _summary(args, res, out: Path, report) -> int:

@@ -162,11 +162,13 @@ def _digest(ckpt: dict) -> str:
 
 def save_checkpoint(path, model, build: dict, *, step: int, config: FitConfig | dict,
                     optimizer=None, history=None, split=None, data=None, complete=False,
-                    selection=None) -> None:
+                    selection=None, distributed=None) -> None:
     """Write a weights-only checkpoint atomically (see the module docstring for its keys).
 
     ``selection``: ``None`` or ``{"step", "validation_rel_l2", "model"}`` (the best model so far
     on the validation impulses, a state dict), stored so that a resumed fit selects the same.
+    ``distributed``: how it was made, ``{"world_size": N, "backend": "gloo" | "nccl" | None}``
+    (default one process).
     """
     from torchsss import __version__
 
@@ -186,6 +188,7 @@ def save_checkpoint(path, model, build: dict, *, step: int, config: FitConfig | 
         "split": split,
         "data": data or {},
         "selection": selection,
+        "distributed": distributed or {"world_size": 1, "backend": None},
     }
     ckpt["digest"] = _digest(ckpt)
     with atomic_write(path, "wb", suffix=".pt") as f:

@@ -165,11 +165,18 @@ class RegularizationConfig:
 
 @dataclass
 class FitConfig:
-    """Everything a fit depends on; ``FIT.toml`` holds any subset (unknown keys are an error)."""
+    """Everything a fit depends on; ``FIT.toml`` holds any subset (unknown keys are an error).
+
+    ``dtype``: ``float32`` (default) or ``float64`` for the model's parameters and arithmetic.
+    ``distributed_timeout_s``: under torchrun, how long a collective waits for the other ranks
+    before the fit fails with a message (a dead rank never hangs the job).
+    """
 
     seed: int = 0
     device: str = "auto"
+    dtype: str = "float32"
     threads: int = 0
+    distributed_timeout_s: float = 300.0
     holdout_fraction: float = 0.2
     eval_every: int = 100
     checkpoint_every: int = 200
@@ -229,6 +236,10 @@ def _validate(cfg: FitConfig, source: str) -> None:
 
     if cfg.device not in ("auto", "cpu", "cuda") and not cfg.device.startswith("cuda:"):
         bad("device", "be auto, cpu, cuda or cuda:N", cfg.device)
+    if cfg.dtype not in ("float32", "float64"):
+        bad("dtype", "be float32 or float64", cfg.dtype)
+    if not cfg.distributed_timeout_s > 0:
+        bad("distributed_timeout_s", "be > 0", cfg.distributed_timeout_s)
     if cfg.threads < 0:
         bad("threads", "be >= 0 (0 = torch's default)", cfg.threads)
     if not 0.0 < cfg.holdout_fraction < 1.0:

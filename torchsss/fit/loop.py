@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -37,7 +38,8 @@ from torchsss.fit.checkpoint import (
     split_path,
 )
 from torchsss.fit.config import FitConfig, FitConfigError, ModelConfig, OptimConfig
-from torchsss.fit.evaluate import evaluate
+from torchsss.fit.distributed import Ranks, from_env, local_device
+from torchsss.fit.evaluate import evaluate as _evaluate_local
 from torchsss.fit.objective import data_loss, neighbour_edges, regularization
 from torchsss.io.files import sha256_file, write_json
 from torchsss.model import HierarchicalTransfer, build_transfer
@@ -339,8 +341,46 @@ def _mean(xs):
     return float(sum(xs) / len(xs)) if xs else float("nan")
 
 
+_PER_IMPULSE = ("ids", "channel", "rel_l2_observed", "rel_l2_truth", "rel_l2_observed_far",
+                "rel_l2_truth_far")
+
+
+def evaluate_sharded(model: HierarchicalTransfer, data: ImpulseData, idx, ranks: Ranks) -> dict:
+    """``torchsss.fit.evaluate.evaluate`` of ``idx``, each rank evaluating its shard, gathered
+    in ``idx``'s order on every rank (the single-process result when ``ranks`` is inactive)."""
+    idx = list(idx)
+    if not ranks.active:
+        return _evaluate_local(model, data, idx)
+    parts = ranks.gather_objects(_evaluate_local(model, data, ranks.shard(idx)))
+    out = {k: v for k, v in parts[0].items() if k not in _PER_IMPULSE}
+    for k in _PER_IMPULSE:
+        if any(p.get(k) is None for p in parts if p.get("ids")):
+            out[k] = None
+            continue
+        merged = [None] * len(idx)
+        for r, part in enumerate(parts):
+            merged[r::ranks.world_size] = part.get(k) or []
+        out[k] = merged
+    return out
+
+
+def _sharded_data_loss(model, data: ImpulseData, sel: torch.Tensor, cfg: FitConfig,
+                       ranks: Ranks, dev) -> torch.Tensor | None:
+    """This rank's share of the step's data term: the mean over its shard of ``sel``, weighted
+    by the shard's share of the batch, so the ranks' terms sum to the mean over ``sel``
+    (``None`` for an empty shard)."""
+    mine = ranks.shard(sel)
+    if mine.numel() == 0:
+        return None
+    pred = model.impulse_response(data.texel[mine].to(dev), data.channel[mine].to(dev))
+    dl = data_loss(pred, data.response[mine].to(dev).to(pred.dtype),
+                   data.sigma[mine].to(dev).to(pred.dtype), data.mask[mine].to(dev),
+                   cfg.loss.form, cfg.loss.model_error_floor)
+    return dl * (mine.numel() / sel.numel()) if ranks.active else dl
+
+
 def homogeneous_start(model: HierarchicalTransfer, data: ImpulseData, train, config: FitConfig,
-                      steps: int) -> list[float]:
+                      steps: int, ranks: Ranks | None = None) -> list[float]:
     """Fit the maps as one homogeneous material first (``model.init = "homogeneous"``, default).
 
     Adam on one ``log sigma_a``, ``log sigma_s'`` per channel and ``eta`` (the learned
@@ -349,8 +389,10 @@ def homogeneous_start(model: HierarchicalTransfer, data: ImpulseData, train, con
     gradient (the per-texel gradients summed over texels, as the chain rule through the
     broadcast gives) and the data term alone (constant maps pay no smoothness). The full fit
     then starts from the best single material instead of the preset, and the validation
-    selection can fall back to it. Returns the loss per step.
+    selection can fall back to it. Under ``ranks`` each rank takes its shard of every batch
+    and the gradients are summed across ranks. Returns the loss per step.
     """
+    ranks = ranks or Ranks()
     cfg, o = config, config.optim
     dev = model.prior.log_sigma_a.device
     p = model.prior
@@ -373,20 +415,20 @@ def homogeneous_start(model: HierarchicalTransfer, data: ImpulseData, train, con
         for gr in opt.param_groups:
             gr["lr"] = o.lr * o.lr_maps_scale * _lr_factor(step, sched)
         sel = train_t[_batch(step, len(train_t), o.batch_size, cfg.seed + 104_729)]
-        pred = model.impulse_response(data.texel[sel].to(dev), data.channel[sel].to(dev))
-        loss = data_loss(pred, data.response[sel].to(dev).to(pred.dtype),
-                         data.sigma[sel].to(dev).to(pred.dtype), data.mask[sel].to(dev),
-                         cfg.loss.form, cfg.loss.model_error_floor)
+        loss = _sharded_data_loss(model, data, sel, cfg, ranks, dev)
         opt.zero_grad(set_to_none=True)
         for m in maps:
             m.grad = None
-        loss.backward()
+        if loss is not None:
+            loss.backward()
         for m, a in zip(maps, scalars, strict=True):
-            a.grad = m.grad.sum(1, keepdim=True)
+            a.grad = (m.grad.sum(1, keepdim=True) if m.grad is not None
+                      else torch.zeros_like(a))
             m.grad = None
+        ranks.sum_gradients(scalars + others)
         opt.step()
         write_maps()
-        losses.append(float(loss.detach()))
+        losses.append(ranks.sum_floats([0.0 if loss is None else float(loss.detach())])[0])
     return losses
 
 
@@ -418,7 +460,8 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
     cfg = config
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    dev = _device(cfg)
+    dev = local_device(_device(cfg))
+    ranks = from_env(cfg.distributed_timeout_s, dev)
     torch.manual_seed(cfg.seed)
     if train is None or holdout is None:
         train, holdout = make_split(data, cfg.holdout_fraction, cfg.seed)
@@ -431,7 +474,7 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
     if int(data.channel.max()) >= model.channels:
         raise TorchSSSValueError(f"fit(): data channels must lie below the model's "
                                  f"{model.channels}")
-    model.to(dev)
+    model.to(device=dev, dtype=getattr(torch, cfg.dtype))
     build = build if build is not None else build_description(model)
     split = {"train": [data.ids[i] for i in train], "holdout": [data.ids[i] for i in holdout]}
     opt = _optimizer(model, cfg)
@@ -453,7 +496,7 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
     if (start == 0 and cfg.model.init == "homogeneous" and cfg.optim.init_steps
             and not model.prior.homogeneous):
         history["init_loss"] = homogeneous_start(model, data, fit_idx, cfg,
-                                                 cfg.optim.init_steps)
+                                                 cfg.optim.init_steps, ranks)
     if val_idx:
         history["validation_ids"] = [data.ids[i] for i in val_idx]
         history.setdefault("validation_step", [])
@@ -470,16 +513,16 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
     t0 = time.perf_counter()
 
     def save(step, complete=False):
-        if out is not None:
+        if out is not None and ranks.is_main:  # rank 0 writes; the others hold the same state
             save_checkpoint(out, model, build, step=step, config=cfg, optimizer=opt,
                             history=history, split=split, data=data_info, complete=complete,
-                            selection=best)
+                            selection=best, distributed=ranks.describe())
 
     def validate(step):
         """Score the model on the validation impulses; keep it if it is the best so far."""
         nonlocal best
         model.eval()
-        v = _mean(evaluate(model, data, val_idx)["rel_l2_observed"])
+        v = _mean(evaluate_sharded(model, data, val_idx, ranks)["rel_l2_observed"])
         model.train()
         history["validation_step"].append(step)
         history["validation_rel_l2"].append(v)
@@ -488,12 +531,12 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
                     "model": {k: t.detach().cpu().clone() for k, t in model.state_dict().items()}}
 
     def held_out():
-        ev = evaluate(model, data, holdout)
+        ev = evaluate_sharded(model, data, holdout, ranks)
         return _mean(ev["rel_l2_observed"]), (
             None if ev["rel_l2_truth"] is None else _mean(ev["rel_l2_truth"]))
 
     bar = None
-    if progress:
+    if progress and ranks.is_main:
         from tqdm import tqdm
 
         bar = tqdm(total=o.steps, initial=start, file=sys.stderr, desc="fit", dynamic_ncols=True)
@@ -505,22 +548,22 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
         for gr in opt.param_groups:
             gr["lr"] = o.lr * gr["scale"] * f
         sel = train_t[_batch(step, len(train_t), o.batch_size, cfg.seed)]
-        texel, channel = data.texel[sel].to(dev), data.channel[sel].to(dev)
-        obs = data.response[sel].to(dev)
-        sig = data.sigma[sel].to(dev)
-        msk = data.mask[sel].to(dev)
-        pred = model.impulse_response(texel, channel)
-        dl = data_loss(pred, obs.to(pred.dtype), sig.to(pred.dtype), msk, cfg.loss.form,
-                       cfg.loss.model_error_floor)
-        reg, _ = regularization(model, cfg.regularization, edges, init_log)
-        loss = dl + reg
+        dl = _sharded_data_loss(model, data, sel, cfg, ranks, dev)
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        loss = dl
+        if ranks.is_main:  # the regularizers count once
+            reg, _ = regularization(model, cfg.regularization, edges, init_log)
+            loss = reg if dl is None else dl + reg
+        if loss is not None:
+            loss.backward()
+        ranks.sum_gradients([q for gr in opt.param_groups for q in gr["params"]])
         opt.step()
         done = step + 1
+        tot, dtot = ranks.sum_floats([0.0 if loss is None else float(loss.detach()),
+                                      0.0 if dl is None else float(dl.detach())])
         history["step"].append(done)
-        history["loss"].append(float(loss.detach()))
-        history["data_loss"].append(float(dl.detach()))
+        history["loss"].append(tot)
+        history["data_loss"].append(dtot)
         history["lr"].append(o.lr * f)
         if val_idx and (done % o.select_every == 0 or done == o.steps):
             validate(done)
@@ -547,7 +590,8 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
             model.load_state_dict(best["model"])
     model.eval()
     save(o.steps, complete=True)
-    ev = evaluate(model, data, holdout)
+    ev = evaluate_sharded(model, data, holdout, ranks)
+    ranks.barrier()  # the checkpoint is complete before any rank returns
     return FitResult(model, history, train, holdout, ev, time.perf_counter() - t0, o.steps,
                      data=data)
 
@@ -586,7 +630,7 @@ def fit_dataset(data_dir, out, config: FitConfig | None = None, *, resume: bool 
         if resume_from.get("data", {}).get("manifest_sha256") != data_info["manifest_sha256"]:
             raise TorchSSSValueError(f"fit_dataset(): {str(out)!r} was fitted on other data "
                                      "(manifest hash differs); cannot resume")
-    elif out.exists():
+    elif out.exists() and int(os.environ.get("RANK", "0") or 0) == 0:
         raise TorchSSSValueError(f"fit_dataset(): out {str(out)!r} exists; pass --resume to "
                                  "continue it or remove it")
     if cfg.threads:
@@ -602,7 +646,8 @@ def fit_dataset(data_dir, out, config: FitConfig | None = None, *, resume: bool 
         if resume_from.get("split", {}).get("holdout") != split_doc["holdout"]:
             raise TorchSSSValueError(f"fit_dataset(): the held-out split of {str(out)!r} differs "
                                      "from this data's; cannot resume")
-    write_json(sp, split_doc)
+    if int(os.environ.get("RANK", "0") or 0) == 0:  # under torchrun, rank 0 writes it
+        write_json(sp, split_doc)
     res = fit(model, data, cfg, train=train, holdout=hold, out=out, build=build,
               data_info=data_info, resume_from=resume_from, progress=progress, callback=callback)
     res.dataset = ds
