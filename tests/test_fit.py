@@ -138,6 +138,20 @@ class TestLoss:
         pp = p.clone().requires_grad_(True)
         assert torch.autograd.gradcheck(lambda q: energy_loss(q, y, s1, m), (pp,))
 
+    def test_row_smoothness_is_the_edge_sum(self):
+        """The kernels' smoothness (a sparse Laplacian quadratic form) against a slow loop over
+        the edges, and its float64 gradcheck."""
+        from torchsss.fit.objective import _smooth_rows
+
+        g = torch.Generator().manual_seed(1)
+        N, C, K = 12, 2, 3
+        e = torch.tensor([[0, 0, 1, 2, 3, 5, 7, 8, 10], [1, 4, 2, 3, 9, 6, 8, 11, 11]])
+        x = torch.randn(C, N, K, dtype=torch.float64, generator=g, requires_grad=True)
+        slow = sum(float(((x[c, s, k] - x[c, t, k]) ** 2).detach())
+                   for c in range(C) for k in range(K) for s, t in e.T.tolist())
+        assert float(_smooth_rows(x, e)) == pytest.approx(slow / (C * e.shape[1] * K), rel=1e-12)
+        assert torch.autograd.gradcheck(lambda y: _smooth_rows(y, e), (x,))
+
     def test_loss_form_config(self):
         assert F.load_config(overrides={"loss": {"form": "energy"}}).loss.form == "energy"
         with pytest.raises(F.FitConfigError, match=r"loss.form must be one of"):

@@ -100,6 +100,33 @@ def _smooth(x: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
     return ((x[..., edges[0]] - x[..., edges[1]]) ** 2).mean()
 
 
+def edge_laplacian(edges: torch.Tensor, n: int, dtype, device) -> torch.Tensor:
+    """The graph Laplacian ``L = D - A`` of ``edges (2, M)`` (each pair once) on ``n`` nodes, a
+    coalesced sparse COO ``(n, n)`` tensor: ``sum_edges (x_s - x_t)^2 = x^T L x``."""
+    s, t = edges[0], edges[1]
+    deg = torch.zeros(n, dtype=dtype, device=device)
+    ones = torch.ones(s.numel(), dtype=dtype, device=device)
+    deg.index_add_(0, s, ones).index_add_(0, t, ones)
+    node = torch.arange(n, device=device)
+    idx = torch.cat([torch.stack([node, node]), torch.stack([s, t]), torch.stack([t, s])], 1)
+    val = torch.cat([deg, -ones, -ones])
+    return torch.sparse_coo_tensor(idx, val, (n, n), check_invariants=False).coalesce()
+
+
+def _smooth_rows(x: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
+    # x (C, N, K): the mean squared difference across the edges of whole rows x[:, t, :], i.e.
+    # the value of ``_smooth(x.transpose(1, 2), edges)``, as the quadratic form
+    # sum_{c,k} x_ck^T L x_ck / (C M K) through one sparse product (its gradient is another):
+    # gathering and scatter-adding C M K differences instead cost 1.1 s a step on a 40 mm plate
+    # at k = 13 (10.5 M kernel entries), 13x the data term.
+    if edges.shape[1] == 0:
+        return x.sum() * 0
+    C, N, K = x.shape
+    L = edge_laplacian(edges, N, x.dtype, x.device)
+    X = x.permute(1, 0, 2).reshape(N, C * K)
+    return (X * torch.sparse.mm(L, X)).sum() / (C * edges.shape[1] * K)
+
+
 def _group_tv(maps: list[torch.Tensor], edges: torch.Tensor, eps: float) -> torch.Tensor:
     # Edge-preserving smoothness shared across channels and maps: the mean over edges of
     # sqrt(sum_{c, map} (x_s - x_t)^2 + eps^2) - eps (Charbonnier-smoothed group total variation;
@@ -130,7 +157,7 @@ def regularization(model: HierarchicalTransfer, cfg: RegularizationConfig, edges
         terms["factor_smoothness"] = cfg.rho_smoothness * _smooth(tf, edges)
     tr = model.local.texel_residual
     if tr is not None and cfg.kernel_smoothness:
-        terms["kernel_smoothness"] = cfg.kernel_smoothness * _smooth(tr.transpose(1, 2), edges)
+        terms["kernel_smoothness"] = cfg.kernel_smoothness * _smooth_rows(tr, edges)
     if cfg.residual_size:
         res = [q for q in model.residual_parameters() if q is not p.radial]
         if res:
