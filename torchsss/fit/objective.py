@@ -21,6 +21,8 @@ loop, the checkpoints, the evaluation or the report.
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 from torchsss.fit.config import RegularizationConfig
@@ -100,9 +102,13 @@ def _smooth(x: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
     return ((x[..., edges[0]] - x[..., edges[1]]) ** 2).mean()
 
 
+@functools.lru_cache(maxsize=8)
 def edge_laplacian(edges: torch.Tensor, n: int, dtype, device) -> torch.Tensor:
     """The graph Laplacian ``L = D - A`` of ``edges (2, M)`` (each pair once) on ``n`` nodes, a
-    coalesced sparse COO ``(n, n)`` tensor: ``sum_edges (x_s - x_t)^2 = x^T L x``."""
+    coalesced sparse COO ``(n, n)`` tensor: ``sum_edges (x_s - x_t)^2 = x^T L x``.
+
+    Cached per ``edges`` object (a fit builds its edges once; the cache holds a reference, so
+    an identity-hashed tensor key cannot be reused by another tensor)."""
     s, t = edges[0], edges[1]
     deg = torch.zeros(n, dtype=dtype, device=device)
     ones = torch.ones(s.numel(), dtype=dtype, device=device)
@@ -123,8 +129,39 @@ def _smooth_rows(x: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
         return x.sum() * 0
     C, N, K = x.shape
     L = edge_laplacian(edges, N, x.dtype, x.device)
-    X = x.permute(1, 0, 2).reshape(N, C * K)
-    return (X * torch.sparse.mm(L, X)).sum() / (C * edges.shape[1] * K)
+    return _LaplacianQuadratic.apply(x, L) / (C * edges.shape[1] * K)
+
+
+class _SumSquares(torch.autograd.Function):
+    """``sum(q^2)`` with the gradient ``2 q`` in one pass (autograd's ``(q * q).mean()`` takes
+    several over the kernels' 10 M entries)."""
+
+    @staticmethod
+    def forward(ctx, q):
+        ctx.save_for_backward(q)
+        flat = q.reshape(-1)
+        return torch.dot(flat, flat)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (q,) = ctx.saved_tensors
+        return q * (2.0 * grad)
+
+
+class _LaplacianQuadratic(torch.autograd.Function):
+    """``sum_c trace(x_c^T L x_c)`` for ``x (C, N, K)`` and a symmetric sparse ``L (N, N)``;
+    the gradient ``2 L x`` is kept from the forward (no second sparse product)."""
+
+    @staticmethod
+    def forward(ctx, x, L):
+        Lx = torch.stack([torch.sparse.mm(L, x[c]) for c in range(x.shape[0])])  # x[c] (N, K)
+        ctx.save_for_backward(Lx)
+        return (x * Lx).sum()
+
+    @staticmethod
+    def backward(ctx, grad):
+        (Lx,) = ctx.saved_tensors
+        return 2.0 * grad * Lx, None
 
 
 def _group_tv(maps: list[torch.Tensor], edges: torch.Tensor, eps: float) -> torch.Tensor:
@@ -161,7 +198,8 @@ def regularization(model: HierarchicalTransfer, cfg: RegularizationConfig, edges
     if cfg.residual_size:
         res = [q for q in model.residual_parameters() if q is not p.radial]
         if res:
-            terms["residual_size"] = cfg.residual_size * sum((q * q).mean() for q in res)
+            terms["residual_size"] = cfg.residual_size * sum(
+                _SumSquares.apply(q) / q.numel() for q in res)
     if p.radial is not None and cfg.radial_smoothness and p.radial.shape[1] > 2:
         g = p.radial
         terms["radial_smoothness"] = cfg.radial_smoothness * (
