@@ -46,6 +46,7 @@ STAGES = {
     "torchsss.fit": 6,
     "torchsss.deploy": 7,
     "torchsss.render": 8,
+    "torchsss.interop": 8.5,    # other renderers' files: above render, below demo
     "torchsss.demo": 9,
     "torchsss.cli": 10,
     "torchsss.__main__": 10,
