@@ -151,6 +151,10 @@ class TestLoss:
                    for c in range(C) for k in range(K) for s, t in e.T.tolist())
         assert float(_smooth_rows(x, e)) == pytest.approx(slow / (C * e.shape[1] * K), rel=1e-12)
         assert torch.autograd.gradcheck(lambda y: _smooth_rows(y, e), (x,))
+        # the ranks of a distributed fit each take some channels: the shares add up
+        parts = [_smooth_rows(x, e, [0]), _smooth_rows(x, e, [1])]
+        assert float(sum(parts)) == pytest.approx(float(_smooth_rows(x, e)), rel=1e-12)
+        assert torch.autograd.gradcheck(lambda y: _smooth_rows(y, e, [1]), (x,))
 
     def test_loss_form_config(self):
         assert F.load_config(overrides={"loss": {"form": "energy"}}).loss.form == "energy"

@@ -10,8 +10,9 @@ Why an explicit gradient all-reduce and not ``DistributedDataParallel``: every r
 whole model (its parameters are maps and corrections over the atlas, not a network replica that
 DDP's bucketing would overlap with a backward pass), the data term is a mean over the step's
 impulses that must equal the single-process one exactly (each rank weighs its shard's mean by
-its share of the batch, the regularizers are added once, on rank 0, and one flat ``SUM``
-all-reduce of the gradients gives the single-process gradient up to summation order), and the
+its share of the batch, each regularizer is added once, by the rank that owns it, and one flat
+``SUM`` all-reduce of the gradients gives the single-process gradient up to summation order),
+and the
 homogeneous start's per-channel scalars are not module parameters at all. One flat buffer per
 step is one collective; DDP would add hooks and buckets for no overlap to gain.
 
@@ -63,6 +64,18 @@ class Ranks:
         """This rank's share of ``items`` (a 1-D tensor or a list): every ``world_size``-th
         element from ``rank``, so the shards of all ranks partition ``items``."""
         return items[self.rank::self.world_size] if self.active else items
+
+    def owns_term(self, name: str) -> bool:
+        """Whether this rank computes the regularizer ``name``. The kernels' smoothness (the
+        costly one: 10 M entries on a 40 mm plate) comes per channel, ``kernel_smoothness:c``,
+        owned by rank ``c mod world_size``; every other term by the last rank (the one with the
+        fewest channels), so the ranks' terms add up to the whole once."""
+        if not self.active:
+            return True
+        base, _, chan = name.partition(":")
+        if base == "kernel_smoothness" and chan:
+            return int(chan) % self.world_size == self.rank
+        return self.rank == self.world_size - 1
 
     # -- collectives ----------------------------------------------------------------------
     def _call(self, what: str, fn, *args):

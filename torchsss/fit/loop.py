@@ -552,10 +552,9 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
         sel = train_t[_batch(step, len(train_t), o.batch_size, cfg.seed)]
         dl = _sharded_data_loss(model, data, sel, cfg, ranks, dev)
         opt.zero_grad(set_to_none=True)
-        loss = dl
-        if ranks.is_main:  # the regularizers count once
-            reg, _ = regularization(model, cfg.regularization, edges, init_log)
-            loss = reg if dl is None else dl + reg
+        # each regularizer counts once: the ranks share them out (all of them on one process)
+        reg, _ = regularization(model, cfg.regularization, edges, init_log, ranks.owns_term)
+        loss = reg if dl is None else dl + reg
         if loss is not None:
             loss.backward()
         ranks.sum_gradients([q for gr in opt.param_groups for q in gr["params"]])

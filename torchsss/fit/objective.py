@@ -119,17 +119,19 @@ def edge_laplacian(edges: torch.Tensor, n: int, dtype, device) -> torch.Tensor:
     return torch.sparse_coo_tensor(idx, val, (n, n), check_invariants=False).coalesce()
 
 
-def _smooth_rows(x: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
+def _smooth_rows(x: torch.Tensor, edges: torch.Tensor, channels=None) -> torch.Tensor:
     # x (C, N, K): the mean squared difference across the edges of whole rows x[:, t, :], i.e.
     # the value of ``_smooth(x.transpose(1, 2), edges)``, as the quadratic form
     # sum_{c,k} x_ck^T L x_ck / (C M K) through one sparse product (its gradient is another):
     # gathering and scatter-adding C M K differences instead cost 1.1 s a step on a 40 mm plate
-    # at k = 13 (10.5 M kernel entries), 13x the data term.
-    if edges.shape[1] == 0:
-        return x.sum() * 0
+    # at k = 13 (10.5 M kernel entries), 13x the data term. ``channels``: only these channels'
+    # share of the sum (the ranks of a distributed fit split the channels).
     C, N, K = x.shape
+    chans = list(range(C)) if channels is None else list(channels)
+    if edges.shape[1] == 0 or not chans:
+        return x.sum() * 0
     L = edge_laplacian(edges, N, x.dtype, x.device)
-    return _LaplacianQuadratic.apply(x, L) / (C * edges.shape[1] * K)
+    return _LaplacianQuadratic.apply(x, L, tuple(chans)) / (C * edges.shape[1] * K)
 
 
 class _SumSquares(torch.autograd.Function):
@@ -149,19 +151,26 @@ class _SumSquares(torch.autograd.Function):
 
 
 class _LaplacianQuadratic(torch.autograd.Function):
-    """``sum_c trace(x_c^T L x_c)`` for ``x (C, N, K)`` and a symmetric sparse ``L (N, N)``;
-    the gradient ``2 L x`` is kept from the forward (no second sparse product)."""
+    """``sum_{c in chans} trace(x_c^T L x_c)`` for ``x (C, N, K)`` and a symmetric sparse
+    ``L (N, N)``; the gradient ``2 L x_c`` is kept from the forward (no second sparse product)
+    and returned as one tensor (zero in the other channels)."""
 
     @staticmethod
-    def forward(ctx, x, L):
-        Lx = torch.stack([torch.sparse.mm(L, x[c]) for c in range(x.shape[0])])  # x[c] (N, K)
-        ctx.save_for_backward(Lx)
-        return (x * Lx).sum()
+    def forward(ctx, x, L, chans):
+        Lx = [torch.sparse.mm(L, x[c]) for c in chans]  # x[c]: (N, K), contiguous
+        ctx.chans, ctx.shape = chans, x.shape
+        ctx.save_for_backward(*Lx)
+        return sum((x[c] * y).sum() for c, y in zip(chans, Lx, strict=True))
 
     @staticmethod
     def backward(ctx, grad):
-        (Lx,) = ctx.saved_tensors
-        return 2.0 * grad * Lx, None
+        Lx = ctx.saved_tensors
+        if ctx.chans == tuple(range(ctx.shape[0])):
+            return torch.stack(Lx) * (2.0 * grad), None, None
+        g = grad.new_zeros(ctx.shape)
+        for c, y in zip(ctx.chans, Lx, strict=True):
+            g[c] = y * (2.0 * grad)
+        return g, None, None
 
 
 def _group_tv(maps: list[torch.Tensor], edges: torch.Tensor, eps: float) -> torch.Tensor:
@@ -175,36 +184,46 @@ def _group_tv(maps: list[torch.Tensor], edges: torch.Tensor, eps: float) -> torc
     return (torch.sqrt(sq + eps * eps) - eps).mean()
 
 
-def regularization(model: HierarchicalTransfer, cfg: RegularizationConfig, edges, init_log=None):
-    """The weighted sum of the regularizers and its parts (a dict of floats)."""
+def regularization(model: HierarchicalTransfer, cfg: RegularizationConfig, edges, init_log=None,
+                   want=None):
+    """The weighted sum of the regularizers and its parts (a dict of floats).
+
+    ``want(name) -> bool`` (default: every term) restricts it to some terms: the ranks of a
+    distributed fit share the terms out (``torchsss.fit.distributed.Ranks.owns_term``), their
+    sums adding up to the whole.
+    """
+    want = want or (lambda name: True)
     p = model.prior
     terms = {}
     zero = p.log_sigma_a.sum() * 0
-    if not p.homogeneous and cfg.maps_smoothness:
+    if not p.homogeneous and cfg.maps_smoothness and want("maps_smoothness"):
         if cfg.maps_smoothness_norm == "group-tv":
             terms["maps_smoothness"] = cfg.maps_smoothness * _group_tv(
                 [p.log_sigma_a, p.log_sigma_s_prime], edges, cfg.maps_tv_eps)
         else:
             terms["maps_smoothness"] = cfg.maps_smoothness * (
                 _smooth(p.log_sigma_a, edges) + _smooth(p.log_sigma_s_prime, edges))
-    if model.modulation.learnable and cfg.rho_smoothness:
+    if model.modulation.learnable and cfg.rho_smoothness and want("rho_smoothness"):
         terms["rho_smoothness"] = cfg.rho_smoothness * _smooth(model.modulation.log_rho, edges)
     tf = model.local.texel_factor
-    if tf is not None and cfg.rho_smoothness:
+    if tf is not None and cfg.rho_smoothness and want("factor_smoothness"):
         terms["factor_smoothness"] = cfg.rho_smoothness * _smooth(tf, edges)
     tr = model.local.texel_residual
     if tr is not None and cfg.kernel_smoothness:
-        terms["kernel_smoothness"] = cfg.kernel_smoothness * _smooth_rows(tr, edges)
-    if cfg.residual_size:
+        chans = [c for c in range(tr.shape[0]) if want(f"kernel_smoothness:{c}")]
+        if chans:
+            terms["kernel_smoothness"] = cfg.kernel_smoothness * _smooth_rows(tr, edges, chans)
+    if cfg.residual_size and want("residual_size"):
         res = [q for q in model.residual_parameters() if q is not p.radial]
         if res:
             terms["residual_size"] = cfg.residual_size * sum(
                 _SumSquares.apply(q) / q.numel() for q in res)
-    if p.radial is not None and cfg.radial_smoothness and p.radial.shape[1] > 2:
+    if (p.radial is not None and cfg.radial_smoothness and p.radial.shape[1] > 2
+            and want("radial_smoothness")):
         g = p.radial
         terms["radial_smoothness"] = cfg.radial_smoothness * (
             (g[:, 2:] - 2 * g[:, 1:-1] + g[:, :-2]) ** 2).mean()
-    if cfg.maps_prior and init_log is not None:
+    if cfg.maps_prior and init_log is not None and want("maps_prior"):
         terms["maps_prior"] = cfg.maps_prior * (
             ((p.log_sigma_a - init_log[0]) ** 2).mean()
             + ((p.log_sigma_s_prime - init_log[1]) ** 2).mean())
