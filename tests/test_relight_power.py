@@ -7,10 +7,11 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import sys
 
 import numpy as np
 import pytest
-import torch
 import trimesh
 
 from torchsss import render as R
@@ -18,6 +19,9 @@ from torchsss.cli import main as cli_main
 from torchsss.geometry.atlas import build_atlas
 from torchsss.geometry.mesh import builtin
 from torchsss.render.relight import flux_summary
+
+sys.path.insert(0, os.path.dirname(__file__))
+from test_relight import BlurModel  # noqa: E402  (the same stand-in model)
 
 ETA = 1.4
 P = 1e-3
@@ -203,22 +207,6 @@ class TestInsideAndErrors:
         s = flux_summary(res)
         assert s == "flux entering L635nm 0.972 mW, L532nm 0.97 mW, L476nm 0.25 uW"
         assert "2.94" not in s  # never the sum of the channels
-
-
-class BlurModel(torch.nn.Module):
-    """Stand-in transfer model: a 3x3 box spread of the flux over the texel area."""
-
-    def __init__(self, atlas, channels=3):
-        super().__init__()
-        self.texture_size = atlas.mask.shape
-        self.channels = channels
-        self.register_buffer("inv_area", torch.from_numpy(
-            np.where(atlas.mask, 1.0 / np.maximum(atlas.area_mm2, 1e-12), 0.0)).float())
-        self.eta = ETA
-
-    def forward(self, E):
-        k = torch.full((self.channels, 1, 3, 3), 1.0 / 9.0)
-        return torch.nn.functional.conv2d(E, k, padding=1, groups=self.channels) * self.inv_area
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,6 @@ existing output is refused unless ``--overwrite``.
 from __future__ import annotations
 
 import argparse
-import errno
 import importlib
 import json
 import os
@@ -23,6 +22,7 @@ import pkgutil
 import sys
 
 from torchsss._cli_errors import report_error
+from torchsss.io.files import DISK_FULL_ERRNOS, disk_full_cause  # noqa: F401 (re-exported)
 
 
 class CLIError(Exception):
@@ -35,26 +35,6 @@ class DiskFullError(CLIError):
     """The disk filled while writing an output: one line naming the path, exit status 1."""
 
     exit_code = 1
-
-
-# errno values that mean the file system has no room left (a quota counts as a full disk)
-DISK_FULL_ERRNOS = frozenset(e for e in (getattr(errno, "ENOSPC", None),
-                                         getattr(errno, "EDQUOT", None)) if e is not None)
-
-
-def disk_full_cause(exc: BaseException | None) -> OSError | None:
-    """The ``OSError`` with a disk-full errno in ``exc``'s cause/context chain, else ``None``.
-
-    Writers wrap it (``torch.save`` raises a ``RuntimeError`` whose context is the
-    ``OSError(ENOSPC)``; the ONNX exporter raises its own error type), so the chain is walked.
-    """
-    seen = set()
-    while exc is not None and id(exc) not in seen:
-        seen.add(id(exc))
-        if isinstance(exc, OSError) and exc.errno in DISK_FULL_ERRNOS:
-            return exc
-        exc = exc.__cause__ or exc.__context__
-    return None
 
 
 class _Parser(argparse.ArgumentParser):

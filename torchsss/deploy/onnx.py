@@ -32,7 +32,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import datetime as _dt
-import errno
 import io
 import logging
 import os
@@ -51,7 +50,7 @@ from torchsss.deploy.frozen import FrozenTransfer
 from torchsss.deploy.graph_passes import bypass_batch_expand, fold_constants, narrow_indices
 from torchsss.deploy.runtime import ort_session, run_onnx
 from torchsss.deploy.sidecar import SIDECAR_FORMAT, SIDECAR_VERSION, UNITS, validate_sidecar
-from torchsss.io.files import sha256_file, write_json
+from torchsss.io.files import disk_full_cause, sha256_file, write_json
 from torchsss.model import HierarchicalTransfer
 
 __all__ = [
@@ -235,9 +234,6 @@ def _resolve_shape(model, example_input, texture_size, channels) -> tuple[int, i
     return int(channels), H, W
 
 
-# errno values of a full file system (a quota counts as full)
-_DISK_FULL = frozenset(e for e in (getattr(errno, "ENOSPC", None), getattr(errno, "EDQUOT", None))
-                       if e is not None)
 # the dynamo exporter's op registry logs one warning per torchvision op when torchvision (which
 # torchsss does not use) is not installed; only those records are dropped
 _REGISTRY_LOGGER = "torch.onnx._internal.exporter._registration"
@@ -245,17 +241,6 @@ _REGISTRY_LOGGER = "torch.onnx._internal.exporter._registration"
 
 def _no_torchvision_notice(record: logging.LogRecord) -> bool:
     return not str(record.msg).startswith("torchvision is not installed")
-
-
-def _disk_full_cause(exc: BaseException | None) -> OSError | None:
-    """The disk-full ``OSError`` in ``exc``'s cause/context chain (exporters wrap it), or None."""
-    seen = set()
-    while exc is not None and id(exc) not in seen:
-        seen.add(id(exc))
-        if isinstance(exc, OSError) and exc.errno in _DISK_FULL:
-            return exc
-        exc = exc.__cause__ or exc.__context__
-    return None
 
 
 def _export_graph(model, x, path: str, opset: int, exporter: str) -> list[str]:
@@ -288,7 +273,7 @@ def _run_exporter(model, x, path: str, opset: int, exporter: str, log) -> list[s
                                   dynamic_axes={INPUT_NAME: {0: "batch"},
                                                 OUTPUT_NAME: {0: "batch"}})
         except Exception as exc:
-            full = _disk_full_cause(exc)
+            full = disk_full_cause(exc)
             if full is not None:
                 raise OSError(full.errno, full.strerror or os.strerror(full.errno),
                               path) from exc

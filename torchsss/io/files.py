@@ -11,6 +11,7 @@ Must not import torch, numpy or anything of torchsss: ``rig`` (which never needs
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
@@ -20,8 +21,27 @@ from pathlib import Path
 
 __all__ = [
     "atomic_path", "atomic_write", "current_umask", "fsync_path", "sha256_file", "write_json",
-    "write_text",
+    "write_text", "DISK_FULL_ERRNOS", "disk_full_cause",
 ]
+
+# errno values that mean the file system has no room left (a quota counts as a full disk)
+DISK_FULL_ERRNOS = frozenset(e for e in (getattr(errno, "ENOSPC", None),
+                                         getattr(errno, "EDQUOT", None)) if e is not None)
+
+
+def disk_full_cause(exc: BaseException | None) -> OSError | None:
+    """The ``OSError`` with a disk-full errno in ``exc``'s cause/context chain, else ``None``.
+
+    Writers wrap it (``torch.save`` raises a ``RuntimeError`` whose context is the
+    ``OSError(ENOSPC)``; the ONNX exporter raises its own error type), so the chain is walked.
+    """
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, OSError) and exc.errno in DISK_FULL_ERRNOS:
+            return exc
+        exc = exc.__cause__ or exc.__context__
+    return None
 
 _UMASK_LOCK = threading.Lock()
 
