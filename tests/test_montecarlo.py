@@ -232,8 +232,25 @@ def test_compiled_kernel_h_function():
     r = mc.simulate_halfspace(0.1, 0.9, 0.0, 1.0, 200_000, seed=8, compile=True)
     assert abs(zscore(r.R_total, exact_reflectance(0.9, 1.0), r.R_total_stderr)) < Z_MAX
     assert r.energy_balance == pytest.approx(1.0, abs=1e-12)
+    # the compiled run leaves its mark in the cache: "auto" then compiles from 1e6 photons
+    key = (False, False, True, "torch.float64", "cpu")
+    assert mc.compile_marker(key).is_file() and mc.auto_compile(1_000_000, key)
     s = mc.simulate_slab(1.0, 9.0, 0.75, 1.0, 0.2, 100_000, seed=9, compile=True)
     assert abs(zscore(s.T_total, 0.66096, s.T_total_stderr, 0.5e-5)) < Z_MAX
+
+
+def test_auto_compile_only_where_it_pays(tmp_path, monkeypatch):
+    """A first compile into a fresh cache costs ~140 s: "auto" compiles from 5e6 photons, or from
+    1e6 once this kernel is in the current cache; never below 1e6."""
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
+    key = (False, True, False, "torch.float32", "cpu")
+    assert not mc.auto_compile(2_000_000, key)
+    assert mc.auto_compile(mc.AUTO_COMPILE_COLD_PHOTONS, key)
+    assert mc.compile_marker(key).parent.parent == tmp_path
+    mc.compile_marker(key).parent.mkdir(parents=True)
+    mc.compile_marker(key).touch()
+    assert mc.auto_compile(1_000_000, key) and not mc.auto_compile(999_999, key)
+    assert not mc.auto_compile(2_000_000, (False, True, False, "torch.float64", "cpu"))
 
 
 def test_events_per_call_relaunch():

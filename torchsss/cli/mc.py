@@ -160,7 +160,9 @@ def register(subparsers) -> None:
     p.add_argument("--float32", action="store_true", help="float32 photon state (tallies stay "
                    "float64); about 2x faster")
     p.add_argument("--compile", choices=("auto", "on", "off"), default="auto",
-                   help="torch.compile the transport kernel (auto: from 1e6 photons)")
+                   help="torch.compile the transport kernel (auto: from 5e6 photons, or from "
+                        "1e6 when this kernel is already in torch.compile's cache: a first "
+                        "compile costs ~2 minutes on a CPU)")
     p.add_argument("--out", required=True, help="output profile .npz")
     p.add_argument("--plot", default=None, help="also draw R(r) with dipole models to this PNG")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -38,9 +38,12 @@ References:
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 import time
 from dataclasses import dataclass, field, fields
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -54,6 +57,10 @@ __all__ = [
     "fresnel_reflectance_internal",
     "specular_reflectance",
     "default_r_edges",
+    "auto_compile",
+    "compile_marker",
+    "AUTO_COMPILE_MIN_PHOTONS",
+    "AUTO_COMPILE_COLD_PHOTONS",
 ]
 
 _DEFAULT_POOL = 1 << 16
@@ -361,6 +368,51 @@ def _fresnel_inside(cos_i, eta):
 _KERNELS: dict = {}
 
 
+# ``compile="auto"``: compile only where it pays. Measured on this project's 2-core CPU machine
+# (MCML's case, `torchsss mc`): eager 25,000 photons/s (float32) / 16,000 (float64); compiled
+# 54,000-80,000, but the first compile of a kernel into a fresh inductor cache costs ~140 s
+# (from a warm cache: seconds). Cold, compiling pays from about 5e6 photons; warm, from 1e6.
+AUTO_COMPILE_MIN_PHOTONS = 1_000_000
+AUTO_COMPILE_COLD_PHOTONS = 5_000_000
+
+
+def _inductor_cache_dir() -> Path:
+    """torch.compile's (inductor's) on-disk cache: ``TORCHINDUCTOR_CACHE_DIR`` or its default."""
+    d = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
+    if d:
+        return Path(d)
+    import getpass
+    import tempfile
+
+    return Path(tempfile.gettempdir()) / f"torchinductor_{getpass.getuser()}"
+
+
+def compile_marker(key: tuple) -> Path:
+    """The file that says a kernel of configuration ``key`` was compiled into the current
+    inductor cache (it lives inside that cache, so clearing the cache clears it too)."""
+    tag = hashlib.sha256(repr((torch.__version__, key)).encode()).hexdigest()[:16]
+    return _inductor_cache_dir() / "torchsss" / f"mc-kernel-{tag}"
+
+
+def auto_compile(photons: int, key: tuple) -> bool:
+    """``compile="auto"``: no below ``AUTO_COMPILE_MIN_PHOTONS``; yes from
+    ``AUTO_COMPILE_COLD_PHOTONS``; in between only when this configuration was compiled into
+    the current cache before (:func:`compile_marker`), so a user's first run is not a
+    two-minute compile."""
+    if photons < AUTO_COMPILE_MIN_PHOTONS:
+        return False
+    return photons >= AUTO_COMPILE_COLD_PHOTONS or compile_marker(key).exists()
+
+
+def _mark_compiled(key: tuple) -> None:
+    try:
+        m = compile_marker(key)
+        m.parent.mkdir(parents=True, exist_ok=True)
+        m.touch()
+    except OSError:  # a read-only or full cache only costs the next run its shortcut
+        pass
+
+
 def _get_kernel(slab: bool, use_hg: bool, matched: bool, k: int, compiled: bool):
     key = (slab, use_hg, matched, k, compiled)
     if key not in _KERNELS:
@@ -471,8 +523,9 @@ def _simulate(fn, sigma_a, sigma_s, g, eta, thickness, photons, r_edges, theta, 
     d = thickness if slab else math.inf
     prm = torch.tensor([1.0 / mu_t, albedo, 1.0 - albedo, g, g * g, eta, d, ux0, uz0,
                         roulette_threshold, roulette_chance], dtype=f64, device=device)
+    cache_key = (slab, use_hg, matched, str(dtype), device.type)
     if compile == "auto":
-        compile = photons >= 1_000_000
+        compile = auto_compile(photons, cache_key)
     if events_per_call is None:
         events_per_call = 8 if compile else 1
     k = int(events_per_call)
@@ -572,6 +625,8 @@ def _simulate(fn, sigma_a, sigma_s, g, eta, thickness, photons, r_edges, theta, 
         var = (Pb.reshape(shape) * (mb - mean) ** 2).sum(0) / ((B - 1) * P)
         return mean / norm, np.sqrt(var) / norm
 
+    if compile:
+        _mark_compiled(cache_key)
     area = math.pi * (r_edges_np[1:] ** 2 - r_edges_np[:-1] ** 2)
     tr = tal_r.view(B, nr + 1)[:, :nr].cpu().numpy()
     tr1 = tal_r1.view(B, nr + 1)[:, :nr].cpu().numpy()
@@ -628,8 +683,9 @@ def simulate_halfspace(sigma_a: float, sigma_s: float, g: float, eta: float, pho
         progress: a tqdm progress bar on stderr.
         max_iterations: raise RuntimeError beyond this many events per slot (a guard).
         compile: run the kernel through ``torch.compile`` (one fused loop per call; the first
-            call of a process compiles for 10-30 s on a CPU); ``"auto"`` compiles from 1e6
-            photons on.
+            call of a process compiles for 10-30 s on a CPU, ~140 s into a fresh cache);
+            ``"auto"`` (:func:`auto_compile`) compiles from 5e6 photons, or from 1e6
+            when the same kernel was compiled into the current inductor cache before.
         events_per_call: events per slot per kernel call (default 8 compiled, 1 eager); the
             compiled kernel unrolls them into one pass over the slots, which cuts the per-call
             overhead that dominates the tail of a run.
