@@ -345,8 +345,11 @@ def main(argv: list[str] | None = None) -> int:
               + "; laser off. Clear with rig estop --reset, then continue with --resume",
               file=sys.stderr)
         return 130
-    except KeyboardInterrupt:
-        print(f"\nrig {args.command}: stopped (laser off)"
+    except KeyboardInterrupt as exc:
+        # a capture says what it knows about the laser (confirmed off, or not); the other
+        # commands switch it off in their own finally
+        laser = getattr(exc, "laser", "laser off")
+        print(f"\nrig {args.command}: stopped; {laser}"
               + ("; continue with --resume" if args.command == "capture" else ""),
               file=sys.stderr)
         return 130

@@ -1011,10 +1011,14 @@ class Session:
                 raise
             finally:
                 try:
+                    stopping = sys.exc_info()[1]
+                    if self.rig is not None and self.rig.projector.make_safe():
+                        self._laser_off_confirmed = True
+                    if isinstance(stopping, KeyboardInterrupt):
+                        # Ctrl-C or a stop signal: the CLI says what is known, not "laser off"
+                        stopping.laser = self._laser_state()
                     if self.rig is not None and self._own_rig:
                         self.rig.close()
-                    elif self.rig is not None:
-                        self.rig.projector.make_safe()
                 finally:
                     self._writer.close(drain=ok)
                     if progress is not None and self.stats["captured"]:

@@ -139,7 +139,8 @@ def test_stop_signals_switch_the_laser_off(emu, tmp_path, sig):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 130, out
-    assert "stopped (laser off); continue with --resume" in out
+    assert ("stopped; laser confirmed off (EMIT OFF acknowledged after the last EMIT ON); "
+            "continue with --resume") in out
     assert emu.projector.emit is False and emu.projector.shutter is False
     assert emu.projector.watchdog_trips == 0  # the host switched it off, not the watchdog
 
