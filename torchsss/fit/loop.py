@@ -280,7 +280,7 @@ class FitResult:
             ``eval_step``, ``holdout_rel_l2`` (observed) and ``holdout_truth_rel_l2``.
         train, holdout: impulse index lists into ``data``.
         holdout_eval: the final held-out ``evaluate`` dict.
-        seconds: wall time of the fit.
+        seconds: wall time of the fit (its homogeneous start included).
         steps: steps done.
         data: the ``ImpulseData`` fitted (what ``write_report`` takes).
         dataset: the ``ImpulseDataset`` read, when ``fit_dataset`` ran it (else ``None``).
@@ -495,6 +495,7 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
         history = resume_from.get("history") or history
         start = int(resume_from["step"])
         best = resume_from.get("selection")
+    t0 = time.perf_counter()  # the fit's time includes its homogeneous start
     if (start == 0 and cfg.model.init == "homogeneous" and cfg.optim.init_steps
             and not model.prior.homogeneous):
         history["init_loss"] = homogeneous_start(model, data, fit_idx, cfg,
@@ -512,7 +513,6 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
             init_log = (sa.log().to(dev)[:, None], ssp.log().to(dev)[:, None])
     train_t = torch.as_tensor(fit_idx, dtype=torch.long)
     o = cfg.optim
-    t0 = time.perf_counter()
 
     def save(step, complete=False):
         if out is not None and ranks.is_main:  # rank 0 writes; the others hold the same state
