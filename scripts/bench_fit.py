@@ -25,6 +25,7 @@ CPU cores.
 
     .venv/bin/python scripts/bench_fit.py --data /tmp/marble      # simulates it when missing
     .venv/bin/python scripts/bench_fit.py --data /tmp/plate --object plate   # the veined plate
+    .venv/bin/python scripts/bench_fit.py --data /tmp/plate40 --object plate40   # 40 mm plate
     .venv/bin/python scripts/bench_fit.py --data DIR --config FIT.toml --json
 """
 
@@ -190,10 +191,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default="/tmp/torchsss-bench-marble",
                     help="impulse dataset folder (simulated with the defaults when missing)")
-    ap.add_argument("--object", choices=["sphere", "plate"], default="sphere",
+    ap.add_argument("--object", choices=["sphere", "plate", "plate40"], default="sphere",
                     help="what to simulate when --data is missing: the simulator's default "
-                         "veined sphere, or the veined plate (24 x 24 x 7.2 mm, marble-broad, "
-                         "0.5 mm texels, analytic near field, camera above, 192 impulses)")
+                         "veined sphere, the veined plate (24 x 24 x 7.2 mm, marble-broad, "
+                         "0.5 mm texels, analytic near field, camera above, 192 impulses), or "
+                         "plate40 (40 x 40 x 12 mm, the same otherwise, 180 impulses: the shape "
+                         "of the independent check in issue 12)")
     ap.add_argument("--config", help="FIT.toml for the full model (baselines override it)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = config/default)")
     ap.add_argument("--report", help="write the full model's report (PNG + JSON) here")
@@ -212,9 +215,11 @@ def main(argv=None) -> int:
 
         print(f"simulating the veined {args.object} into {root} ...", file=sys.stderr)
         t0 = time.perf_counter()
-        if args.object == "plate":
-            simulate_dataset(root, object="plate", material="marble-broad", size_mm=24.0,
-                             texels_per_mm=2.0, impulses=64, view_dirs=[[0.0, 0.0, 1.0]],
+        if args.object in ("plate", "plate40"):
+            big = args.object == "plate40"
+            simulate_dataset(root, object="plate", material="marble-broad",
+                             size_mm=40.0 if big else 24.0, texels_per_mm=2.0,
+                             impulses=60 if big else 64, view_dirs=[[0.0, 0.0, 1.0]],
                              progress=args.progress)
         else:
             simulate_dataset(root, progress=args.progress)
