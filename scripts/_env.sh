@@ -1,7 +1,8 @@
 # Sourced by scripts/demo and scripts/test: create (or reuse) .venv at the repo root, install
 # torch==2.13.0 first where the venv has no torch (a bare `torch` requirement left to resolve on its
-# own downloads a multi-GB CUDA build), then the project with its test extras. Reinstalls only when
-# pyproject.toml changed since the last install.
+# own downloads a multi-GB CUDA build), then the project with its test extras, then (optional, never
+# fatal) the `interop` extra (Mitsuba 3). Reinstalls only when pyproject.toml changed since the last
+# install.
 set -euo pipefail
 # pip on some machines warns about local index folders it cannot find; keep that noise out
 pipq() {
@@ -35,5 +36,9 @@ HASH="$(cat pyproject.toml | "$VPY" -c 'import hashlib,sys; print(hashlib.sha256
 if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$HASH" ]; then
     echo "[setup] installing torchsss with its test extras" >&2
     pipq -e ".[test]"
+    # optional: Mitsuba 3 (extra `interop`) lets the interop test render a plate against
+    # torchsss relight; where it cannot be installed that one test skips and says why
+    pipq -e ".[interop]" || echo "[setup] mitsuba could not be installed: the Mitsuba" \
+        "rendering test will skip (pip install -e '.[interop]' to retry)" >&2
     echo "$HASH" > "$STAMP"
 fi
