@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 from torchsss.cli import DiskFullError
@@ -67,7 +66,9 @@ def run(args: argparse.Namespace) -> int:
                            f"--overwrite to replace it")
         # a resumed run rewrites its own report; a new one refuses someone else's
         refuse_existing(args, ("--report", report))
-    if int(os.environ.get("RANK", "0") or 0) != 0:
+    from torchsss.fit.distributed import env_rank
+
+    if env_rank() != 0:
         # under torchrun: ranks > 0 take their share of every step and write nothing (no
         # checkpoint, split, report or summary: rank 0 does)
         fit_dataset(data, out, cfg, resume=args.resume, progress=False)

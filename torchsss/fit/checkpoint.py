@@ -166,7 +166,8 @@ def save_checkpoint(path, model, build: dict, *, step: int, config: FitConfig | 
     """Write a weights-only checkpoint atomically (see the module docstring for its keys).
 
     ``selection``: ``None`` or ``{"step", "validation_rel_l2", "model"}`` (the best model so far
-    on the validation impulses, a state dict), stored so that a resumed fit selects the same.
+    on the validation impulses: its parameters by name), stored so that a resumed fit selects
+    the same.
     ``distributed``: how it was made, ``{"world_size": N, "backend": "gloo" | "nccl" | None}``
     (default one process).
     """

@@ -30,7 +30,7 @@ from datetime import timedelta
 
 import torch
 
-__all__ = ["Ranks", "RankFailure", "from_env", "local_device"]
+__all__ = ["Ranks", "RankFailure", "from_env", "local_device", "env_rank"]
 
 
 class RankFailure(RuntimeError):
@@ -149,6 +149,12 @@ def from_env(timeout_s: float = 300.0, device: torch.device | None = None) -> Ra
         dist.init_process_group(backend, timeout=timedelta(seconds=float(timeout_s)))
     return Ranks(dist.get_rank(), dist.get_world_size(), str(dist.get_backend()),
                  float(timeout_s))
+
+
+def env_rank() -> int:
+    """This process's rank as torchrun sets it (``RANK``), 0 without torchrun; readable before
+    the process group exists (the CLI and the dataset reader decide who writes)."""
+    return int(os.environ.get("RANK", "0") or 0)
 
 
 def local_device(device: torch.device) -> torch.device:

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -38,7 +37,7 @@ from torchsss.fit.checkpoint import (
     split_path,
 )
 from torchsss.fit.config import FitConfig, FitConfigError, ModelConfig, OptimConfig
-from torchsss.fit.distributed import Ranks, from_env, local_device
+from torchsss.fit.distributed import Ranks, env_rank, from_env, local_device
 from torchsss.fit.evaluate import evaluate as _evaluate_local
 from torchsss.fit.objective import data_loss, neighbour_edges, regularization
 from torchsss.io.files import sha256_file, write_json
@@ -529,8 +528,9 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
         history["validation_step"].append(step)
         history["validation_rel_l2"].append(v)
         if best is None or v < best["validation_rel_l2"]:
+            # the parameters only: the buffers (pair pattern, texel geometry) never change
             best = {"step": step, "validation_rel_l2": v,
-                    "model": {k: t.detach().cpu().clone() for k, t in model.state_dict().items()}}
+                    "model": {k: t.detach().cpu().clone() for k, t in model.named_parameters()}}
 
     def held_out():
         ev = evaluate_sharded(model, data, holdout, ranks)
@@ -555,12 +555,11 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
         # each regularizer counts once: the ranks share them out (all of them on one process)
         reg, _ = regularization(model, cfg.regularization, edges, init_log, ranks.owns_term)
         loss = reg if dl is None else dl + reg
-        if loss is not None:
-            loss.backward()
+        loss.backward()
         ranks.sum_gradients([q for gr in opt.param_groups for q in gr["params"]])
         opt.step()
         done = step + 1
-        tot, dtot = ranks.sum_floats([0.0 if loss is None else float(loss.detach()),
+        tot, dtot = ranks.sum_floats([float(loss.detach()),
                                       0.0 if dl is None else float(dl.detach())])
         history["step"].append(done)
         history["loss"].append(tot)
@@ -588,7 +587,10 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
     if best is not None:
         history["selected_step"] = int(best["step"])
         if best["step"] != o.steps:
-            model.load_state_dict(best["model"])
+            with torch.no_grad():
+                params = dict(model.named_parameters())
+                for k, t in best["model"].items():
+                    params[k].copy_(t)
     model.eval()
     save(o.steps, complete=True)
     ev = evaluate_sharded(model, data, holdout, ranks)
@@ -631,7 +633,7 @@ def fit_dataset(data_dir, out, config: FitConfig | None = None, *, resume: bool 
         if resume_from.get("data", {}).get("manifest_sha256") != data_info["manifest_sha256"]:
             raise TorchSSSValueError(f"fit_dataset(): {str(out)!r} was fitted on other data "
                                      "(manifest hash differs); cannot resume")
-    elif out.exists() and int(os.environ.get("RANK", "0") or 0) == 0:
+    elif out.exists() and env_rank() == 0:
         raise TorchSSSValueError(f"fit_dataset(): out {str(out)!r} exists; pass --resume to "
                                  "continue it or remove it")
     if cfg.threads:
@@ -647,7 +649,7 @@ def fit_dataset(data_dir, out, config: FitConfig | None = None, *, resume: bool 
         if resume_from.get("split", {}).get("holdout") != split_doc["holdout"]:
             raise TorchSSSValueError(f"fit_dataset(): the held-out split of {str(out)!r} differs "
                                      "from this data's; cannot resume")
-    if int(os.environ.get("RANK", "0") or 0) == 0:  # under torchrun, rank 0 writes it
+    if env_rank() == 0:  # under torchrun, rank 0 writes it
         write_json(sp, split_doc)
     res = fit(model, data, cfg, train=train, holdout=hold, out=out, build=build,
               data_info=data_info, resume_from=resume_from, progress=progress, callback=callback)
