@@ -24,6 +24,7 @@ Imports torch only (no other ``torchsss.fit`` module).
 
 from __future__ import annotations
 
+import atexit
 import os
 from dataclasses import dataclass
 from datetime import timedelta
@@ -147,8 +148,23 @@ def from_env(timeout_s: float = 300.0, device: torch.device | None = None) -> Ra
     if not dist.is_initialized():
         backend = "nccl" if device is not None and device.type == "cuda" else "gloo"
         dist.init_process_group(backend, timeout=timedelta(seconds=float(timeout_s)))
+        atexit.register(_destroy)
     return Ranks(dist.get_rank(), dist.get_world_size(), str(dist.get_backend()),
                  float(timeout_s))
+
+
+def _destroy() -> None:
+    """Destroy the process group while the interpreter is still whole. Left to interpreter
+    finalization, gloo's worker threads can release their last tensors after Python is torn
+    down and abort the process (SIGABRT at exit, seen once in CI after a complete fit; the
+    issue pytorch/pytorch#179291 describes the same crash)."""
+    import torch.distributed as dist
+
+    try:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+    except Exception:  # noqa: BLE001 - a failed teardown must not hide the fit's own exit status
+        pass
 
 
 def env_rank() -> int:
