@@ -49,10 +49,6 @@ from torchsss._checks import TorchSSSValueError
 __all__ = ["DiffusionOperator", "Assembled", "Multigrid", "pcg", "boundary_faces",
            "VCycle", "DiffusionSolveError", "FACE_DIRECTIONS"]
 
-# torch calls its CSR support "beta" on every construction; it is what this module is built on
-warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta",
-                        category=UserWarning)
-
 #: the six face directions ``(axis, sign)``, in the order boundary faces are listed
 FACE_DIRECTIONS = ((0, -1), (0, 1), (1, -1), (1, 1), (2, -1), (2, 1))
 
@@ -112,11 +108,20 @@ def _csr(rows: np.ndarray, cols: np.ndarray, vals, n_rows: int, n_cols: int,
     return _from_scipy(m, device, dtype)
 
 
+def _sparse_csr(crow, col, values, size, device=None) -> torch.Tensor:
+    """``torch.sparse_csr_tensor`` without its "beta" notice (printed on every construction;
+    CSR is what this module is built on)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+        return torch.sparse_csr_tensor(crow, col, values, size=size, device=device,
+                                       check_invariants=False)
+
+
 def _from_scipy(m, device=None, dtype=torch.float64) -> torch.Tensor:
-    return torch.sparse_csr_tensor(
-        torch.from_numpy(m.indptr.astype(np.int64)), torch.from_numpy(m.indices.astype(np.int64)),
-        torch.from_numpy(np.asarray(m.data, np.float64)).to(dtype), size=m.shape,
-        device=device, check_invariants=False)
+    return _sparse_csr(torch.from_numpy(m.indptr.astype(np.int64)),
+                       torch.from_numpy(m.indices.astype(np.int64)),
+                       torch.from_numpy(np.asarray(m.data, np.float64)).to(dtype), m.shape,
+                       device)
 
 
 def _to_scipy(t: torch.Tensor):
@@ -343,10 +348,11 @@ class DiffusionOperator:
         device: where the structure and the solves live (CPU or CUDA).
         dtype: the solves' floating-point type.
         rtol, maxiter: the conjugate gradient's relative residual and iteration limit.
+        coarsest: the multigrid coarsens until a level has at most this many unknowns.
     """
 
     def __init__(self, inside, pitch: float, *, device=None, dtype=torch.float64,
-                 rtol: float = 1e-8, maxiter: int = 500):
+                 rtol: float = 1e-8, maxiter: int = 500, coarsest: int = 1500):
         ins = np.asarray(inside, dtype=bool)
         if ins.ndim != 3 or not ins.any():
             raise TorchSSSValueError(
@@ -361,7 +367,7 @@ class DiffusionOperator:
             raise TorchSSSValueError(f"DiffusionOperator(): pitch must be > 0 [mm]; got {pitch}")
         self.inside, self.pitch = ins, float(pitch)
         self.device, self.dtype = torch.device(device or "cpu"), dtype
-        self.rtol, self.maxiter = float(rtol), int(maxiter)
+        self.rtol, self.maxiter, self.coarsest = float(rtol), int(maxiter), int(coarsest)
         self.n = int(ins.sum())
         i, j = _face_pairs(ins)
         fv, fn = boundary_faces(ins)
@@ -389,11 +395,11 @@ class DiffusionOperator:
     @functools.cached_property
     def multigrid(self) -> Multigrid:
         """The grid's multigrid hierarchy (prolongations; built on first use)."""
-        return Multigrid(self.inside, device=self.device, dtype=self.dtype)
+        return Multigrid(self.inside, coarsest=self.coarsest, device=self.device,
+                         dtype=self.dtype)
 
     def _matrix(self, values: torch.Tensor) -> torch.Tensor:
-        return torch.sparse_csr_tensor(self._crow, self._col, values, size=(self.n, self.n),
-                                       check_invariants=False)
+        return _sparse_csr(self._crow, self._col, values, (self.n, self.n))
 
     # -- K(sigma_a, sigma_s', A) -------------------------------------------------------------
     def assemble(self, sigma_a, sigma_s_prime, A) -> Assembled:
