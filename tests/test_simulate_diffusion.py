@@ -164,18 +164,20 @@ class TestEnergyBalance:
 
 
 class TestReciprocity:
-    def test_green_function_symmetric(self):
+    # the direct solve is symmetric to rounding; the multigrid CG to its residual (1e-10)
+    @pytest.mark.parametrize("method, rel", [("lu", 1e-10), ("cg", 1e-8)])
+    def test_green_function_symmetric(self, method, rel):
         # inhomogeneous (inclusions), sources and detectors placed alike (trilinear both ways)
         g = VoxelGrid.box((8.0, 8.0, 5.0), 0.5)
         f = make_field("inclusions", seed=1, bounds=[[-4, -4, -2.5], [4, 4, 2.5]])
         sa, ss = f(g.centers)
-        s = DiffusionSolver(g, sa[1], ss[1], f.eta)
+        s = DiffusionSolver(g, sa[1], ss[1], f.eta, method=method)
         a, b = np.array([[-2.3, 1.1, 1.7]]), np.array([[2.9, -0.4, -1.2]])
         Pa, Pb = g.trilinear(a), g.trilinear(b)
         ab = float((Pb.T @ s.solve(Pa))[0, 0])
         ba = float((Pa.T @ s.solve(Pb))[0, 0])
         assert ab > 0
-        assert ab == pytest.approx(ba, rel=1e-10)
+        assert ab == pytest.approx(ba, rel=rel)
 
     def test_surface_impulses(self):
         # the response on the surface at b to a hit at a equals the response at a to a hit at b
@@ -204,6 +206,8 @@ class TestSolver:
                             rng.uniform(0.5, 2.0, g.num_voxels), 1.3)
         q = rng.random((g.num_voxels, 3))
         np.testing.assert_allclose(s.solve(q), spla.spsolve(s.K.tocsc(), q), rtol=1e-9)
+        lu = DiffusionSolver(g, s.sigma_a, s.sigma_s_prime, 1.3, method="lu")
+        np.testing.assert_allclose(lu.solve(q), spla.spsolve(s.K.tocsc(), q), rtol=1e-12)
         assert abs(s.K - s.K.T).max() < 1e-14  # symmetric
 
     def test_nested_dissection_is_permutation(self):

@@ -189,10 +189,15 @@ class Multigrid:
     grid only and are built once, here; :meth:`setup` takes ``K`` and returns the
     :class:`VCycle` with the Galerkin coarse operators ``A_{l+1} = P^T A_l P`` (so every level is
     SPD and the V-cycle is an SPD preconditioner). The coarsening stops at ``coarsest`` unknowns.
+
+    The V-cycle runs in ``dtype`` (float32 by default, whatever the solve's type: torch's float64
+    CSR products are 5-20x slower on the CPU, measured on the 40 mm plate, and a preconditioner
+    only needs to approximate ``K^-1``; :func:`pcg` uses the flexible step that tolerates its
+    rounding, so a float64 solve still reaches 1e-12).
     """
 
     def __init__(self, inside: np.ndarray, *, coarsest: int = 1500, nu: int = 2,
-                 omega: float = 0.7, device=None, dtype=torch.float64):
+                 omega: float = 0.7, device=None, dtype=torch.float32):
         import scipy.sparse as sp
 
         self.nu, self.omega, self.coarsest = int(nu), float(omega), int(coarsest)
@@ -206,6 +211,7 @@ class Multigrid:
                 break
             self.P.append(sp.csr_matrix((vals, (rows, cols)), shape=(n, nc)))
             mask, n = coarse, nc
+        self.dtype = dtype
         self._P = [_from_scipy(P, device, dtype) for P in self.P]
         self._R = [_from_scipy(P.T.tocsr(), device, dtype) for P in self.P]
 
@@ -217,15 +223,16 @@ class Multigrid:
         """The V-cycle for the CSR matrix ``K`` (its values detached; the Galerkin products are
         formed by scipy on the CPU and moved to ``K``'s device)."""
         Ks = _to_scipy(K)
+        dev, dt = K.device, self.dtype
         levels = []
         for P, Pt, Ps in zip(self._P, self._R, self.P, strict=True):
-            A = _from_scipy(Ks, K.device, K.dtype)
-            d = torch.from_numpy(Ks.diagonal()).to(A)
-            levels.append(_Level(A, (1.0 / d)[:, None], P.to(A), Pt.to(A)))
+            A = _from_scipy(Ks, dev, dt)
+            d = torch.from_numpy(Ks.diagonal()).to(device=dev, dtype=dt)
+            levels.append(_Level(A, (1.0 / d)[:, None], P.to(dev), Pt.to(dev)))
             Ks = (Ps.T @ (Ks @ Ps)).tocsr()
-        Ac = torch.from_numpy(Ks.toarray()).to(device=K.device, dtype=K.dtype)
-        levels.append(_Level(Ac, (1.0 / torch.diagonal(Ac))[:, None], None, None))
-        return VCycle(levels, torch.linalg.cholesky(Ac), self.nu, self.omega)
+        Ac = torch.from_numpy(Ks.toarray()).to(device=dev)  # float64 for the factorization
+        levels.append(_Level(Ac.to(dt), None, None, None))
+        return VCycle(levels, torch.linalg.cholesky(Ac).to(dt), self.nu, self.omega)
 
 
 class VCycle:
@@ -250,7 +257,8 @@ class VCycle:
         return x
 
     def __call__(self, r: torch.Tensor) -> torch.Tensor:
-        return self._cycle(0, r)
+        dt = self.chol.dtype
+        return self._cycle(0, r.to(dt)).to(r.dtype)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -262,8 +270,9 @@ def pcg(matvec, b: torch.Tensor, precond=None, *, rtol: float = 1e-8, maxiter: i
         x0: torch.Tensor | None = None, what: str = "pcg") -> tuple[torch.Tensor, dict]:
     """Solve ``A x = b`` for SPD ``A`` and many right-hand sides ``b (N, k)`` at once.
 
-    Each column runs its own conjugate gradient (its own step lengths ``alpha``, ``beta``); the
-    loop stops when every column's residual ``||b - A x|| <= rtol ||b||`` (columns of zeros give
+    Each column runs its own conjugate gradient (its own step lengths ``alpha``, ``beta``), with
+    the flexible (Polak-Ribiere) ``beta = r_new . (z_new - z_old) / r_old . z_old``, which keeps
+    the convergence when the preconditioner is applied in lower precision; the loop stops when every column's residual ``||b - A x|| <= rtol ||b||`` (columns of zeros give
     zeros). ``precond(r)`` is an SPD approximation of ``A^-1`` applied to ``(N, k)`` residuals.
 
     Returns ``x`` and ``{"iterations", "residual"}`` (the worst column's relative residual);
@@ -299,12 +308,13 @@ def pcg(matvec, b: torch.Tensor, precond=None, *, rtol: float = 1e-8, maxiter: i
                                       f"(residual {worst})")
         if worst <= rtol:
             break
-        Z = precond(R) if precond is not None else R
-        rz_new = (R * Z).sum(0)
-        beta = torch.where(rz > 0, rz_new / torch.where(rz > 0, rz, torch.ones_like(rz)),
+        Z_new = precond(R) if precond is not None else R
+        rz_new = (R * Z_new).sum(0)
+        num = rz_new - (R * Z).sum(0) if precond is not None else rz_new
+        beta = torch.where(rz > 0, num / torch.where(rz > 0, rz, torch.ones_like(rz)),
                            torch.zeros_like(rz))
-        Pd = Z + beta * Pd
-        rz = rz_new
+        Pd = Z_new + beta * Pd
+        Z, rz = Z_new, rz_new
     out = X[:, 0] if vec else X
     return out, {"iterations": it, "residual": worst}
 
@@ -395,8 +405,7 @@ class DiffusionOperator:
     @functools.cached_property
     def multigrid(self) -> Multigrid:
         """The grid's multigrid hierarchy (prolongations; built on first use)."""
-        return Multigrid(self.inside, coarsest=self.coarsest, device=self.device,
-                         dtype=self.dtype)
+        return Multigrid(self.inside, coarsest=self.coarsest, device=self.device)
 
     def _matrix(self, values: torch.Tensor) -> torch.Tensor:
         return _sparse_csr(self._crow, self._col, values, (self.n, self.n))

@@ -32,8 +32,8 @@ import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
 from torchsss._checks import TorchSSSValueError
-
-_DIRS = [(0, -1), (0, 1), (1, -1), (1, 1), (2, -1), (2, 1)]
+from torchsss.physics.diffusion import FACE_DIRECTIONS as _DIRS
+from torchsss.physics.diffusion import boundary_faces
 
 
 def boundary_A(eta: float, method: str = "polynomial") -> float:
@@ -144,17 +144,7 @@ class VoxelGrid:
     def faces(self) -> dict[str, np.ndarray]:
         """Boundary faces (interior voxel next to an exterior one): ``voxel (Nf,)`` int64,
         ``normal (Nf, 3)`` outward axis normal, ``center (Nf, 3)`` [mm]."""
-        idx, ins = self.index, self.inside
-        vox, nrm = [], []
-        for axis, sign in _DIRS:
-            nb = np.roll(ins, -sign, axis=axis)  # neighbour in direction sign along axis
-            sel = ins & ~nb
-            vox.append(idx[sel])
-            n = np.zeros((int(sel.sum()), 3))
-            n[:, axis] = sign
-            nrm.append(n)
-        vox = np.concatenate(vox)
-        nrm = np.concatenate(nrm)
+        vox, nrm = boundary_faces(self.inside)
         return {"voxel": vox, "normal": nrm, "center": self.centers[vox] + 0.5 * self.pitch * nrm}
 
     def trilinear(self, points, normalize: bool = True) -> sp.csc_matrix:
@@ -315,14 +305,24 @@ class DiffusionSolver:
         fresnel_method: how ``F_dr`` is computed for ``A`` (``"polynomial"`` as in the dipole, or
             ``"exact"``), passed to :func:`torchsss.physics.optics.boundary_factor_A`.
         A: override the boundary factor directly (then ``eta`` is only recorded).
+        method: ``"cg"`` (default): the conjugate gradient preconditioned by multigrid of
+            :class:`torchsss.physics.diffusion.DiffusionOperator`, which also assembles ``K``
+            (one discretization for the simulator and the fit); ``"lu"``: SuperLU on a
+            nested-dissection ordering (the reference; minutes and GBs at 1e6 voxels).
+        rtol: the conjugate gradient's relative residual (``1e-10``: the truth's solve error is
+            far below its discretization error).
 
     ``solve(q)`` takes the power deposited per voxel ``q (N,)`` or ``(N, k)`` [W] and returns the
     fluence ``phi`` [W mm^-2]; ``face_exitance(phi)`` the exitance at each boundary face
-    [W mm^-2]. The first solve factorizes (``factor_seconds`` records how long it took).
+    [W mm^-2]. The first solve sets up the multigrid (or factorizes); ``factor_seconds`` records
+    how long that took.
     """
 
     def __init__(self, grid: VoxelGrid, sigma_a, sigma_s_prime, eta: float = 1.4, *,
-                 fresnel_method: str = "polynomial", A: float | None = None):
+                 fresnel_method: str = "polynomial", A: float | None = None,
+                 method: str = "cg", rtol: float = 1e-10):
+        import torch
+
         n = grid.num_voxels
         sa = np.broadcast_to(np.asarray(sigma_a, dtype=np.float64), (n,)).copy()
         ss = np.broadcast_to(np.asarray(sigma_s_prime, dtype=np.float64), (n,)).copy()
@@ -332,72 +332,61 @@ class DiffusionSolver:
                     f"DiffusionSolver(): {name} must be finite and > 0 everywhere; got min "
                     f"{float(np.min(v))}"
                 )
+        if method not in ("cg", "lu"):
+            raise TorchSSSValueError(f"DiffusionSolver(): method must be 'cg' or 'lu'; got "
+                                     f"{method!r}")
         self.grid = grid
         self.sigma_a = sa
         self.sigma_s_prime = ss
         self.eta = float(eta)
         self.A = float(A) if A is not None else boundary_A(eta, fresnel_method)
         self.D = 1.0 / (3.0 * (sa + ss))
-        self.K, self.face_g = self._assemble()
+        self.method = method
+        self.op = _operator(grid, float(rtol))
+        with torch.no_grad():
+            self._K = self.op.assemble(torch.from_numpy(sa), torch.from_numpy(ss), self.A)
+        self.face_g = self._K.face_g.numpy()
+        self.K = _to_scipy_csc(self._K)
         self._lu = None
         self._perm = None
         self.factor_seconds = None
 
-    def _assemble(self):
-        g, h = self.grid, self.grid.pitch
-        idx, D = g.index, self.D
-        n = g.num_voxels
-        rows, cols, vals = [], [], []
-        diag = self.sigma_a * h**3  # absorption: sigma_a phi h^3
-        for axis in range(3):
-            lo = [slice(None)] * 3
-            hi = [slice(None)] * 3
-            lo[axis] = slice(0, -1)
-            hi[axis] = slice(1, None)
-            i, j = idx[tuple(lo)].ravel(), idx[tuple(hi)].ravel()
-            m = (i >= 0) & (j >= 0)
-            i, j = i[m], j[m]
-            # interior face: harmonic-mean D, conductance D_ij h^2 / h
-            c = 2 * D[i] * D[j] / (D[i] + D[j]) * h
-            rows += [i, j]
-            cols += [j, i]
-            vals += [-c, -c]
-            diag = diag + np.bincount(i, weights=c, minlength=n) + np.bincount(j, weights=c,
-                                                                                minlength=n)
-        # boundary face: power g phi_i, g = h^2 / (2A + h / (2 D_i))
-        fv = g.faces["voxel"]
-        face_g = h * h / (2 * self.A + h / (2 * D[fv]))
-        diag = diag + np.bincount(fv, weights=face_g, minlength=n)
-        rows.append(np.arange(n))
-        cols.append(np.arange(n))
-        vals.append(diag)
-        K = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                          shape=(n, n))
-        return K, face_g
-
     def factorize(self) -> None:
-        """Sparse LU (SuperLU, symmetric mode, no pivoting: the matrix is SPD) on a nested-
-        dissection ordering. Called by the first :meth:`solve`."""
-        if self._lu is not None:
+        """Set up the multigrid (``cg``) or factorize: sparse LU (SuperLU, symmetric mode, no
+        pivoting: the matrix is SPD) on a nested-dissection ordering (``lu``). Called by the
+        first :meth:`solve`."""
+        if self.factor_seconds is not None:
             return
         t0 = time.perf_counter()
-        perm = nested_dissection(self.grid.index)
-        Kp = self.K[perm][:, perm].tocsc()
-        self._lu = spla.splu(Kp, permc_spec="NATURAL", diag_pivot_thresh=0.0,
-                             options={"SymmetricMode": True})
-        self._perm = perm
+        if self.method == "cg":
+            self._K.preconditioner()
+        else:
+            perm = nested_dissection(self.grid.index)
+            Kp = self.K[perm][:, perm].tocsc()
+            self._lu = spla.splu(Kp, permc_spec="NATURAL", diag_pivot_thresh=0.0,
+                                 options={"SymmetricMode": True})
+            self._perm = perm
         self.factor_seconds = time.perf_counter() - t0
 
-    def solve(self, q, batch: int = 64) -> np.ndarray:
-        """Fluence for sources ``q`` (``(N,)``, ``(N, k)``, dense or sparse) [W per voxel]."""
+    def solve(self, q, batch: int = 32) -> np.ndarray:
+        """Fluence for sources ``q`` (``(N,)``, ``(N, k)``, dense or sparse) [W per voxel],
+        ``batch`` right-hand sides at a time."""
+        import torch
+
         self.factorize()
         q = q.toarray() if sp.issparse(q) else np.asarray(q, dtype=np.float64)
         vec = q.ndim == 1
         q2 = q.reshape(q.shape[0], -1)
         out = np.empty_like(q2, dtype=np.float64)
         for s in range(0, q2.shape[1], batch):
-            x = self._lu.solve(np.ascontiguousarray(q2[self._perm, s:s + batch]))
-            out[self._perm, s:s + batch] = x.reshape(len(self._perm), -1)
+            if self.method == "cg":
+                with torch.no_grad():
+                    out[:, s:s + batch] = self.op.solve(
+                        self._K, torch.from_numpy(np.ascontiguousarray(q2[:, s:s + batch]))
+                    ).numpy()
+            else:
+                x = self._lu.solve(np.ascontiguousarray(q2[self._perm, s:s + batch]))
+                out[self._perm, s:s + batch] = x.reshape(len(self._perm), -1)
         return out[:, 0] if vec else out
 
     def face_exitance(self, phi: np.ndarray) -> np.ndarray:
@@ -426,6 +415,23 @@ class DiffusionSolver:
         rel = np.abs(injected - absorbed - exitant) / np.abs(injected)
         return {"injected": injected, "absorbed": absorbed, "exitant": exitant,
                 "relative_error": rel}
+
+
+def _operator(grid: VoxelGrid, rtol: float):
+    """The grid's :class:`~torchsss.physics.diffusion.DiffusionOperator` (one per grid and
+    tolerance, shared by its channels' solvers: the structure and multigrid prolongations)."""
+    from torchsss.physics.diffusion import DiffusionOperator
+
+    cache = grid.__dict__.setdefault("_operators", {})
+    if rtol not in cache:
+        cache[rtol] = DiffusionOperator(grid.inside, grid.pitch, rtol=rtol)
+    return cache[rtol]
+
+
+def _to_scipy_csc(K) -> sp.csc_matrix:
+    M = K.matrix
+    return sp.csr_matrix((M.values().numpy(), M.col_indices().numpy(), M.crow_indices().numpy()),
+                         shape=tuple(M.shape)).tocsc()
 
 
 __all__ = ["VoxelGrid", "DiffusionSolver", "nested_dissection", "boundary_A"]
