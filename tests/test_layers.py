@@ -42,11 +42,13 @@ STAGES = {
     "torchsss.geometry": 2,
     "torchsss.data": 3,
     "torchsss.simulate": 4,
+    "torchsss.capture": 4.5,    # calibration, resampling captures: above simulate (virtual rig)
     "torchsss.model": 5,
     "torchsss.fit": 6,
     "torchsss.deploy": 7,
     "torchsss.render": 8,
     "torchsss.interop": 8.5,    # other renderers' files: above render, below demo
+    "torchsss.view": 8.7,       # the browser viewer: serves an export, above render
     "torchsss.demo": 9,
     "torchsss.cli": 10,
     "torchsss.__main__": 10,

@@ -37,6 +37,7 @@ _LAZY = {
     "geometry",
     "data",
     "simulate",
+    "capture",
     "model",
     "fit",
     "deploy",
