@@ -249,11 +249,15 @@ class VCycle:
         lvl = self.levels[k]
         w = self.omega * lvl.inv_diag
         x = w * b  # the first sweep, from x = 0
+
+        def residual():  # b - A x, in the product's own buffer
+            return (lvl.A @ x).neg_().add_(b)
+
         for _ in range(self.nu - 1):
-            x = x + w * (b - lvl.A @ x)
-        x = x + lvl.P @ self._cycle(k + 1, lvl.R @ (b - lvl.A @ x))
+            x.addcmul_(w, residual())
+        x.add_(lvl.P @ self._cycle(k + 1, lvl.R @ residual()))
         for _ in range(self.nu):
-            x = x + w * (b - lvl.A @ x)
+            x.addcmul_(w, residual())
         return x
 
     def __call__(self, r: torch.Tensor) -> torch.Tensor:
@@ -272,21 +276,26 @@ def pcg(matvec, b: torch.Tensor, precond=None, *, rtol: float = 1e-8, maxiter: i
 
     Each column runs its own conjugate gradient (its own step lengths ``alpha``, ``beta``), with
     the flexible (Polak-Ribiere) ``beta = r_new . (z_new - z_old) / r_old . z_old``, which keeps
-    the convergence when the preconditioner is applied in lower precision; the loop stops when every column's residual ``||b - A x|| <= rtol ||b||`` (columns of zeros give
-    zeros). ``precond(r)`` is an SPD approximation of ``A^-1`` applied to ``(N, k)`` residuals.
+    the convergence when the preconditioner is applied in lower precision; the loop stops when
+    every column's residual ``||b - A x|| <= rtol ||b||`` (columns of zeros give zeros).
+    ``precond(r)`` is an SPD approximation of ``A^-1`` applied to ``(N, k)`` residuals.
 
     Returns ``x`` and ``{"iterations", "residual"}`` (the worst column's relative residual);
     raises :class:`DiffusionSolveError` after ``maxiter`` iterations.
     """
     vec = b.ndim == 1
     B = b.reshape(b.shape[0], -1)
+
+    def dot(u, v):  # column-wise u . v (einsum is 10x slower here, measured)
+        return torch.linalg.vecdot(u, v, dim=0)
+
     bnorm = torch.linalg.vector_norm(B, dim=0)
     scale = torch.where(bnorm > 0, bnorm, torch.ones_like(bnorm))
     X = torch.zeros_like(B) if x0 is None else x0.reshape(B.shape).clone()
     R = B - matvec(X) if x0 is not None else B.clone()
     Z = precond(R) if precond is not None else R
-    Pd = Z
-    rz = (R * Z).sum(0)
+    Pd = Z.clone()
+    rz = dot(R, Z)
     it = 0
     worst = float((torch.linalg.vector_norm(R, dim=0) / scale).max())
     while worst > rtol:
@@ -295,11 +304,12 @@ def pcg(matvec, b: torch.Tensor, precond=None, *, rtol: float = 1e-8, maxiter: i
                 f"{what}: the conjugate gradient did not converge in {maxiter} iterations "
                 f"(relative residual {worst:.3g} > rtol {rtol:g})")
         AP = matvec(Pd)
-        pap = (Pd * AP).sum(0)
+        pap = dot(Pd, AP)
         alpha = torch.where(pap > 0, rz / torch.where(pap > 0, pap, torch.ones_like(pap)),
                             torch.zeros_like(pap))
-        X = X + alpha * Pd
-        R = R - alpha * AP
+        X.addcmul_(Pd, alpha)
+        R.addcmul_(AP, alpha.neg_())
+        del AP
         it += 1
         rn = torch.linalg.vector_norm(R, dim=0) / scale
         worst = float(rn.max())
@@ -308,13 +318,18 @@ def pcg(matvec, b: torch.Tensor, precond=None, *, rtol: float = 1e-8, maxiter: i
                                       f"(residual {worst})")
         if worst <= rtol:
             break
-        Z_new = precond(R) if precond is not None else R
-        rz_new = (R * Z_new).sum(0)
-        num = rz_new - (R * Z).sum(0) if precond is not None else rz_new
+        if precond is not None:
+            rz_old_new = dot(R, Z)  # r_new . z_old (flexible step)
+            Z = precond(R)
+            rz_new = dot(R, Z)
+            num = rz_new - rz_old_new
+        else:
+            Z = R
+            rz_new = num = dot(R, R)
         beta = torch.where(rz > 0, num / torch.where(rz > 0, rz, torch.ones_like(rz)),
                            torch.zeros_like(rz))
-        Pd = Z_new + beta * Pd
-        Z, rz = Z_new, rz_new
+        Pd.mul_(beta).add_(Z)
+        rz = rz_new
     out = X[:, 0] if vec else X
     return out, {"iterations": it, "residual": worst}
 
@@ -340,6 +355,11 @@ class Assembled:
     def matrix(self) -> torch.Tensor:
         """``K`` as a torch CSR tensor (values detached)."""
         return self.op._matrix(self.values.detach())
+
+    def set_preconditioner(self, vc: VCycle) -> None:
+        """Use ``vc`` (a V-cycle set up for nearby coefficients: any SPD approximation of
+        ``K^-1`` keeps the solve exact, a stale one costs iterations) instead of building one."""
+        self._mg = vc
 
     def preconditioner(self) -> VCycle:
         """The multigrid V-cycle for this ``K`` (set up on first use, then kept)."""

@@ -324,7 +324,7 @@ class SurfaceSimulator:
             j0_texel[sel] = self._footprint_exitance(cand[sel], field, c, n)
         return {"rhs": rhs, "near_faces": nf, "beta": beta, "j0_face": -Df * dn,
                 "phi0_face_cell": phi0[fvox], "texels": cand, "j0_texel": j0_texel,
-                "analytic": True}
+                "analytic": True, "phi0": phi0}
 
     def _face_points(self, faces: np.ndarray) -> np.ndarray:
         """Boundary-face centres moved onto the true surface (the tangent plane of the nearest
