@@ -42,3 +42,39 @@ if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$HASH" ]; then
         "rendering test will skip (pip install -e '.[interop]' to retry)" >&2
     echo "$HASH" > "$STAMP"
 fi
+# optional (never fatal): the browser viewer's npm packages (`torchsss view` and its test; pinned
+# by torchsss/view/package-lock.json), installed where npm is present and again only when the
+# lock file changes
+VIEW_DIR="torchsss/view"
+VIEW_STAMP="$VIEW_DIR/node_modules/.torchsss-npm-ci"
+if command -v npm >/dev/null 2>&1 && [ -f "$VIEW_DIR/package-lock.json" ]; then
+    VHASH="$("$VPY" -c 'import hashlib,sys; print(hashlib.sha256(open(sys.argv[1],"rb").read()).hexdigest())' "$VIEW_DIR/package-lock.json")"
+    if [ ! -f "$VIEW_STAMP" ] || [ "$(cat "$VIEW_STAMP")" != "$VHASH" ]; then
+        echo "[setup] installing the viewer's npm packages (npm ci in $VIEW_DIR)" >&2
+        vlog="$(mktemp)"
+        if (cd "$VIEW_DIR" && npm ci --ignore-scripts --no-audit --no-fund --loglevel=error) \
+                >"$vlog" 2>&1; then
+            echo "$VHASH" > "$VIEW_STAMP"
+        else
+            tail -n 3 "$vlog" >&2 || true
+            echo "[setup] npm ci failed: torchsss view will say how to install, and its" \
+                "browser test will skip" >&2
+        fi
+        rm -f "$vlog"
+    fi
+fi
+# optional (never fatal): Debian's chromium for the viewer's browser test, as root where apt-get
+# is present; tried once (.venv/.torchsss-chromium-tried; delete it to try again)
+CHROME_TRIED=".venv/.torchsss-chromium-tried"
+if ! command -v chromium >/dev/null 2>&1 && [ ! -f "$CHROME_TRIED" ] \
+        && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "[setup] installing Debian's chromium (the viewer's browser test)" >&2
+    touch "$CHROME_TRIED"
+    export DEBIAN_FRONTEND=noninteractive
+    if ! { apt-get install -y -qq chromium >/dev/null 2>&1 \
+            || { apt-get update -qq >/dev/null 2>&1 \
+                 && apt-get install -y -qq chromium >/dev/null 2>&1; }; }; then
+        echo "[setup] chromium could not be installed: the viewer's browser test will skip" \
+            "(apt-get install chromium to retry)" >&2
+    fi
+fi
