@@ -4,7 +4,7 @@ the impulse dataset writer.
 - :mod:`~torchsss.simulate.fields`: procedural sigma_a(x), sigma_s'(x) per wavelength
   (:func:`make_field`, :func:`preset_names`).
 - :mod:`~torchsss.simulate.diffusion`: :class:`VoxelGrid`, :class:`DiffusionSolver`
-  (finite-volume diffusion with the Robin boundary, factorized once per wavelength).
+  (finite-volume diffusion with the Robin boundary, solved by multigrid-preconditioned CG).
 - :mod:`~torchsss.simulate.surface`: :class:`SurfaceSimulator`, flux entering per texel ->
   exitance per texel on an atlas (``response(E)``, ``impulse_responses(...)``).
 - :mod:`~torchsss.simulate.camera`: :class:`HDRCamera`, :func:`visible_texels`,

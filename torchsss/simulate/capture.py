@@ -159,8 +159,8 @@ def simulate_dataset(out_dir, *, object: str = "sphere", material: str = "marble
         fresnel_method: F_dr used for the boundary factor A.
         preview: write ``preview.png`` (material maps and a few log tone-mapped responses).
         progress: tqdm bar on stderr.
-        workers: channels solved in parallel (forked processes; each holds one factorization,
-            about 1 GB at 100k voxels). Results do not depend on it.
+        workers: channels solved in parallel (forked processes, one channel each). Results do
+            not depend on it.
         near_field: ``"analytic"`` (default) resolves the hit exactly: the Robin half-space
             solution of the hit's medium plus a voxel-solved smooth remainder, texels read as
             footprint means (:class:`~torchsss.simulate.surface.SurfaceSimulator`);
@@ -320,7 +320,8 @@ def simulate_dataset(out_dir, *, object: str = "sphere", material: str = "marble
 
 
 class _ChannelJob:
-    """Solve and write every pending impulse of one channel (factorize once, batches of RHS)."""
+    """Solve and write every pending impulse of one channel (one multigrid set-up, batches of
+    right-hand sides)."""
 
     def __init__(self, root, sim, cam, visible, wl, seed):
         self.root, self.sim, self.cam, self.visible, self.wl, self.seed = (
@@ -369,7 +370,7 @@ def _worker(args):
 
 
 def _run_parallel(job, per_channel: dict, workers: int, bar) -> list[dict]:
-    """Channels in ``workers`` forked processes (each factorizes its own channel)."""
+    """Channels in ``workers`` forked processes (each sets up its own channel's solver)."""
     import multiprocessing as mp
 
     global _JOB, _COUNTER
