@@ -68,8 +68,7 @@ def register(subparsers) -> None:
                         "solution plus a voxel-solved remainder, texels as footprint means); "
                         "voxel: the plain voxel solve")
     p.add_argument("--workers", type=int, default=1,
-                   help="wavelengths solved in parallel processes (default 1; ~1 GB each at "
-                        "100k voxels)")
+                   help="wavelengths solved in parallel processes (default 1)")
     p.add_argument("--no-preview", action="store_true", help="skip preview.png")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
