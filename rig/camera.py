@@ -7,15 +7,26 @@ A camera is opened, given an exposure, triggered, and asked for the frame with a
 
 Frames are linear sensor counts (no response curve applied) with the level at which the sensor
 clips, so :func:`rig.hdr.merge_brackets` can combine brackets.
+
+The emulated camera renders a synthetic scene from the emulators' state file, or, when
+``scene`` names a rendered virtual scene (a ``scene.json`` that
+``torchsss.capture.virtual_scene`` writes: what the calibrated rig's camera sees of a simulated
+object for each turntable reading, laser and galvo point of a plan), reads its pre-rendered
+noiseless images (:class:`VirtualScene`) and adds the sensor's noise, dark level, clipping and
+quantization. rig never imports torch: the rendering happens in torchsss, the camera only reads
+numpy files.
 """
 
 from __future__ import annotations
 
 import abc
+import json
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -83,6 +94,73 @@ class Camera(abc.ABC):
         self.close()
 
 
+VIRTUAL_SCENE_FORMAT = "rig-virtual-scene"
+
+
+class VirtualScene:
+    """A rendered virtual scene (``scene.json`` + one ``.npy`` image window per frame).
+
+    ``scene.json``: ``{"format": "rig-virtual-scene", "version": 1, "state": PATH (the
+    emulators' scene file, relative to scene.json's folder), "image_size": [W, H], "sensor":
+    {"gain_e_per_count", "read_noise_counts", "dark_level_counts"}, "frames": [{"angle_deg",
+    "wavelength_nm", "x", "y", "file" (a float32 .npy of counts per mW per ms of exposure above
+    the dark level, or null: the laser misses the object), "window": [r0, r1, c0, c1]}, ...]}``.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        try:
+            d = json.loads(self.path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise CameraError(f"camera: no virtual scene {str(self.path)!r}") from None
+        except (OSError, ValueError) as exc:
+            raise CameraError(f"camera: virtual scene {str(self.path)!r} cannot be read ({exc})"
+                              ) from None
+        if not isinstance(d, dict) or d.get("format") != VIRTUAL_SCENE_FORMAT or \
+                d.get("version") != 1:
+            raise CameraError(f"camera: {str(self.path)!r} is not a {VIRTUAL_SCENE_FORMAT} "
+                              "version 1 file")
+        try:
+            self.width, self.height = (int(v) for v in d["image_size"])
+            sensor = d["sensor"]
+            self.gain = float(sensor["gain_e_per_count"])
+            self.read_noise = float(sensor["read_noise_counts"])
+            self.dark_level = float(sensor["dark_level_counts"])
+            state = Path(d["state"])
+            self.state_path = state if state.is_absolute() else self.path.parent / state
+            self.frames = {}
+            for f in d["frames"]:
+                key = (round(float(f["angle_deg"]) % 360.0, 3), int(f["wavelength_nm"]),
+                       int(f["x"]), int(f["y"]))
+                self.frames[key] = (f.get("file"), tuple(int(v) for v in f.get("window") or ()))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CameraError(f"camera: virtual scene {str(self.path)!r} is malformed ({exc})"
+                              ) from None
+        if not self.gain > 0:
+            raise CameraError(f"camera: virtual scene {str(self.path)!r}: sensor gain must be > 0")
+        self._cache: dict[tuple, np.ndarray] = {}
+
+    def signal(self, state: dict, exposure_ms: float, out: np.ndarray) -> None:
+        """Add the noiseless signal [counts] of ``state`` (laser on) to ``out`` ``(H, W)``."""
+        key = (round(state["angle_deg"] % 360.0, 3), int(round(state["wavelength_nm"])),
+               int(round(state["galvo_x"])), int(round(state["galvo_y"])))
+        if key not in self.frames:
+            raise CameraError(f"camera: the virtual scene {self.path.name} has no frame for "
+                              f"{key[0]:g} deg, {key[1]} nm, galvo ({key[2]}, {key[3]}) (render "
+                              "the plan's readings and points into it)")
+        name, win = self.frames[key]
+        if name is None:
+            return
+        img = self._cache.get(key)
+        if img is None:
+            img = np.load(self.path.parent / name, allow_pickle=False).astype(np.float32)
+            if len(self._cache) > 8:
+                self._cache.clear()
+            self._cache[key] = img
+        r0, r1, c0, c1 = win
+        out[r0:r1, c0:c1] += img * np.float32(state["power_mw"] * exposure_ms)
+
+
 # Mean free path of the emulated material per wavelength, as a fraction of the image width
 # (red light travels furthest in skin, marble and wax).
 _FALLOFF_FRACTION = {635: 0.030, 532: 0.018, 476: 0.012}
@@ -97,8 +175,14 @@ class EmulatedCamera(Camera):
     laser power and the exposure, plus shot and read noise, a dark level, clipping and
     quantization to whole counts.
 
+    With a virtual scene (``scene`` a path ending in ``.json``: :class:`VirtualScene`) the
+    image is the scene's pre-rendered signal for the state (laser power times exposure), with
+    the scene's sensor (gain, read noise, dark level) in place of ``dark_level`` and
+    ``read_noise``.
+
     Args:
-        scene: the emulators' shared state (or a path to its file).
+        scene: the emulators' shared state (or a path to its file), or a virtual scene's
+            ``scene.json``.
         width, height: image size in pixels.
         saturation: full-well level in counts.
         dark_level: mean counts with no light.
@@ -115,9 +199,19 @@ class EmulatedCamera(Camera):
                  drop_rate: float = 0.0, seed: int = 0):
         from .emulators import SceneState
 
+        self.virtual = None
+        if isinstance(scene, (str, os.PathLike)) and str(scene).endswith(".json"):
+            self.virtual = VirtualScene(scene)
+            scene = self.virtual.state_path
         self.scene = scene if isinstance(scene, SceneState) else SceneState(scene)
         self.width = check_int("EmulatedCamera", "width", width, 8, 16384)
         self.height = check_int("EmulatedCamera", "height", height, 8, 16384)
+        if self.virtual is not None:
+            v = self.virtual
+            if (v.width, v.height) != (self.width, self.height):
+                raise CameraError(f"camera: the virtual scene is {v.width}x{v.height} px, the "
+                                  f"camera {self.width}x{self.height} px")
+            dark_level, read_noise = v.dark_level, v.read_noise
         self.saturation = check_float("EmulatedCamera", "saturation", saturation, 1.0, 1e9)
         self.dark_level = float(dark_level)
         self.read_noise = float(read_noise)
@@ -210,8 +304,23 @@ class EmulatedCamera(Camera):
         self._albedo_cache = (angle_deg, albedo)
         return albedo
 
+    def _render_virtual(self, state: dict, exposure_ms: float) -> np.ndarray:
+        v = self.virtual
+        signal = np.zeros((self.height, self.width), dtype=np.float32)
+        if state["emitting"] > 0.5 and state["shutter_open"] > 0.5:
+            v.signal(state, exposure_ms, signal)
+        noise = self.rng.standard_normal(signal.shape, dtype=np.float32)
+        # shot noise (signal / gain electrons -> counts^2) and read noise
+        img = signal + np.float32(self.dark_level)
+        img += noise * np.sqrt(np.maximum(signal, 0.0) / np.float32(v.gain)
+                               + np.float32(self.read_noise ** 2))
+        np.clip(img, 0.0, self.saturation, out=img)
+        return np.rint(img, out=img).astype(np.float32, copy=False)
+
     def render(self, state: dict, exposure_ms: float) -> np.ndarray:
         """The expected image for a scene state plus noise: ``(H, W)`` float32 counts."""
+        if self.virtual is not None:
+            return self._render_virtual(state, exposure_ms)
         h, w = self.height, self.width
         signal = np.zeros((h, w), dtype=np.float32)
         if state["emitting"] > 0.5 and state["shutter_open"] > 0.5:

@@ -13,7 +13,22 @@
 - :mod:`~torchsss.capture.spots`: laser spot centres on the printed board.
 - :mod:`~torchsss.capture.virtual`: rendered board and spot frames with a known truth.
 
-Only numpy, scipy and OpenCV (``cv2``, with ``cv2.aruco``); torch only to read EXR frames.
+From a capture session to an impulse dataset (docs/capture.md):
+
+- :mod:`~torchsss.capture.resample`: :func:`resample_session` (``torchsss resample``): HDR
+  merge, laser hit, texels, fusion, written as an impulse dataset v1 (resumable, streaming).
+- :mod:`~torchsss.capture.hdr`: :func:`merge_bracket` with a per-pixel sigma
+  (:class:`SensorNoise`).
+- :mod:`~torchsss.capture.scene`: :class:`MeshScene` (the mesh, ray casts, surface point ->
+  texel), :func:`laser_hit`, :func:`view_operator` (which texels each pixel sees).
+- :mod:`~torchsss.capture.radiometry`: ``radiometry.json`` (counts -> W mm^-2 sr^-1, the
+  laser's delivered power), :func:`read_radiometry`.
+- :mod:`~torchsss.capture.session_frames`: a rig session's brackets and frames.
+- :mod:`~torchsss.capture.virtual_scene`: the virtual rig's camera view of a simulated object
+  (:func:`render_virtual_scene`), the direct dataset of the same hits, the comparison.
+
+numpy, scipy, OpenCV (``cv2``, with ``cv2.aruco``) and trimesh/embree; torch to read EXR frames,
+for the Fresnel term and the simulator (virtual scenes).
 """
 
 from torchsss.capture.board import BoardDetection, BoardSpec, detect_board
@@ -33,11 +48,17 @@ from torchsss.capture.calibrate import (
 from torchsss.capture.errors import CalibrationError
 from torchsss.capture.frames import read_frames_manifest
 from torchsss.capture.galvo import GalvoModel
+from torchsss.capture.hdr import MergedBracket, SensorNoise, merge_bracket
 from torchsss.capture.pinhole import CameraModel
+from torchsss.capture.radiometry import Radiometry, read_radiometry, write_radiometry
+from torchsss.capture.resample import ResampleOptions, resample_session
+from torchsss.capture.scene import LaserHit, MeshScene, ViewOperator, laser_hit, view_operator
 
 __all__ = [
     "BoardDetection", "BoardSpec", "Calibration", "CalibrationError", "CameraModel",
-    "GalvoModel", "TurntablePose", "calibrate_folder", "calibrate_intrinsics",
-    "calibrate_projector", "calibrate_turntable", "detect_board", "read_calibration",
-    "read_frames_manifest", "validate_calibration", "write_calibration",
+    "GalvoModel", "LaserHit", "MergedBracket", "MeshScene", "Radiometry", "ResampleOptions",
+    "SensorNoise", "TurntablePose", "ViewOperator", "calibrate_folder", "calibrate_intrinsics",
+    "calibrate_projector", "calibrate_turntable", "detect_board", "laser_hit", "merge_bracket",
+    "read_calibration", "read_frames_manifest", "read_radiometry", "resample_session",
+    "validate_calibration", "view_operator", "write_calibration", "write_radiometry",
 ]
