@@ -37,6 +37,7 @@ class VolumeFitConfig:
     tv_weight: float = 1e-3
     tv_eps: float = 1e-2
     select_every: int = 20
+    rereference: bool = True
     optimizer: str = "adam"
     adam_eps: float = 1e-8
     seed: int = 0
@@ -112,7 +113,7 @@ def fit_volume(model, data, train, cfg: VolumeFitConfig | None = None, *, valida
     # stage 1: homogeneous (every voxel of a channel moves together); the reference medium (the
     # sources' depth, the near-field correction) moves to the fitted medium twice on the way
     opt = torch.optim.Adam([*maps, model.log_eta_minus_1], lr=cfg.lr_homogeneous)
-    rounds = {cfg.homogeneous_steps // 2, cfg.homogeneous_steps}
+    rounds = {cfg.homogeneous_steps // 2, cfg.homogeneous_steps} if cfg.rereference else set()
     for step in range(cfg.homogeneous_steps):
         opt.zero_grad(set_to_none=True)
         loss = _loss(model, data, _batch(gen, train, cfg.batch_size))
