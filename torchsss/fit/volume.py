@@ -4,8 +4,12 @@ Two stages, both Adam on the same noise-aware energy loss as the hierarchical fi
 (:func:`torchsss.fit.objective.energy_loss`: per impulse the squared relative L2 error over the
 observed texels):
 
-1. homogeneous: every voxel of a channel moves together (the gradient summed over voxels), with
-   ``eta``: the best homogeneous medium under the same solver;
+1. homogeneous: every voxel of a channel moves together (the gradient summed over voxels): the
+   best homogeneous medium under the same solver; the reference medium of the near-field
+   correction and the sources' depth moves to the fitted medium half-way and at the end. ``eta``
+   stays where it starts unless ``fit_eta`` (fitted together with the moving reference it
+   drifted from the truth's 1.5 to 1.15 on the veined plate, and the held-out error tripled);
+
 2. volume: every voxel on its own, with the total variation of the log maps
    (:meth:`VolumePrior.total_variation`) as the regularizer that keeps the inverse problem posed
    and the veins sharp.
@@ -38,6 +42,7 @@ class VolumeFitConfig:
     tv_eps: float = 1e-2
     select_every: int = 20
     rereference: bool = True
+    fit_eta: bool = False  # eta fitted with the near-field reference drifts (measured: 1.5 -> 1.15)
     optimizer: str = "adam"
     adam_eps: float = 1e-8
     seed: int = 0
@@ -112,7 +117,9 @@ def fit_volume(model, data, train, cfg: VolumeFitConfig | None = None, *, valida
 
     # stage 1: homogeneous (every voxel of a channel moves together); the reference medium (the
     # sources' depth, the near-field correction) moves to the fitted medium twice on the way
-    opt = torch.optim.Adam([*maps, model.log_eta_minus_1], lr=cfg.lr_homogeneous)
+    model.log_eta_minus_1.requires_grad_(cfg.fit_eta)
+    eta = [model.log_eta_minus_1] if cfg.fit_eta else []
+    opt = torch.optim.Adam([*maps, *eta], lr=cfg.lr_homogeneous)
     rounds = {cfg.homogeneous_steps // 2, cfg.homogeneous_steps} if cfg.rereference else set()
     for step in range(cfg.homogeneous_steps):
         opt.zero_grad(set_to_none=True)
@@ -131,8 +138,9 @@ def fit_volume(model, data, train, cfg: VolumeFitConfig | None = None, *, valida
     done = cfg.homogeneous_steps
     validate(done)
     # stage 2: every voxel on its own, total variation on the log maps
-    groups = [{"params": maps, "lr": cfg.lr},
-              {"params": [model.log_eta_minus_1], "lr": cfg.lr * 0.1}]
+    groups = [{"params": maps, "lr": cfg.lr}]
+    if cfg.fit_eta:
+        groups.append({"params": eta, "lr": cfg.lr * 0.1})
     if cfg.optimizer == "adam":
         opt = torch.optim.Adam(groups, eps=cfg.adam_eps)
     else:
