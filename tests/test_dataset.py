@@ -248,3 +248,27 @@ class TestValidation:
         with pytest.raises(DatasetError, match=r"must be an EXR with channels \['response', "
                                                r"'mask', 'sigma'\]"):
             ImpulseDataset(root)[1]
+
+
+def test_parallel_wavelengths_after_the_parent_used_its_thread_pool(tmp_path):
+    """``workers=2`` forks after the parent ran torch's parallel kernels (as any earlier step of
+    a session does): the children must not deadlock in the inherited OpenMP pool. In a
+    subprocess with a timeout, so a regression fails instead of hanging the suite."""
+    import subprocess
+    import sys
+
+    code = (
+        "import torch, numpy as np\n"
+        "torch.set_num_threads(2)\n"
+        "a = torch.randn(1500, 1500); float((a @ a).sum())\n"
+        "from torchsss.simulate.diffusion import VoxelGrid, DiffusionSolver\n"
+        "g = VoxelGrid.box((6, 6, 3), 0.5)\n"
+        "DiffusionSolver(g, 0.01, 1.0).solve(np.ones((g.num_voxels, 2)))\n"
+        "from torchsss.simulate import simulate_dataset\n"
+        f"s = simulate_dataset({str(tmp_path / 'd')!r}, object='sphere', size_mm=8.0, "
+        "impulses=3, workers=2, progress=False, preview=False)\n"
+        "print(s['written'])\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip().splitlines()[-1] == "9"

@@ -365,6 +365,11 @@ def _tick(n: int) -> None:
 
 
 def _worker(args):
+    # a forked child must not enter the OpenMP pool the parent already started (it deadlocks:
+    # GNU OpenMP is not fork-safe); one thread per child runs every torch kernel inline
+    import torch
+
+    torch.set_num_threads(1)
     c, ents = args
     return _JOB(c, ents, _tick)
 
