@@ -251,9 +251,10 @@ class TestValidation:
 
 
 def test_parallel_wavelengths_after_the_parent_used_its_thread_pool(tmp_path):
-    """``workers=2`` forks after the parent ran torch's parallel kernels (as any earlier step of
-    a session does): the children must not deadlock in the inherited OpenMP pool. In a
-    subprocess with a timeout, so a regression fails instead of hanging the suite."""
+    """``workers=2`` after the parent ran torch's parallel kernels and wrote an EXR with
+    OpenEXR's thread pool (as rig.frames does): worker processes must not deadlock in inherited
+    pools (forked ones did, in OpenEXR's writePixels). In a subprocess with a timeout, so a
+    regression fails instead of hanging the suite."""
     import subprocess
     import sys
 
@@ -261,6 +262,10 @@ def test_parallel_wavelengths_after_the_parent_used_its_thread_pool(tmp_path):
         "import torch, numpy as np\n"
         "torch.set_num_threads(2)\n"
         "a = torch.randn(1500, 1500); float((a @ a).sum())\n"
+        "import numpy as np, OpenEXR\n"
+        "OpenEXR.set_global_thread_count(2)\n"
+        f"OpenEXR.File({{'type': OpenEXR.scanlineimage}}, {{'Y': np.ones((64, 64), np.float32)}})"
+        f".write({str(tmp_path / 'y.exr')!r})\n"
         "from torchsss.simulate.diffusion import VoxelGrid, DiffusionSolver\n"
         "g = VoxelGrid.box((6, 6, 3), 0.5)\n"
         "DiffusionSolver(g, 0.01, 1.0).solve(np.ones((g.num_voxels, 2)))\n"

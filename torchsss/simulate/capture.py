@@ -355,7 +355,7 @@ class _ChannelJob:
         return out
 
 
-_JOB = None  # the job and progress counter a forked worker inherits
+_JOB = None  # the job and progress counter of a worker process (set by _init_worker)
 _COUNTER = None
 
 
@@ -364,35 +364,35 @@ def _tick(n: int) -> None:
         _COUNTER.value += n
 
 
-def _worker(args):
-    # a forked child must not enter the OpenMP pool the parent already started (it deadlocks:
-    # GNU OpenMP is not fork-safe); one thread per child runs every torch kernel inline
+def _init_worker(job, counter) -> None:
+    global _JOB, _COUNTER
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(1)  # the workers share the cores
+    _JOB, _COUNTER = job, counter
+
+
+def _worker(args):
     c, ents = args
     return _JOB(c, ents, _tick)
 
 
 def _run_parallel(job, per_channel: dict, workers: int, bar) -> list[dict]:
-    """Channels in ``workers`` forked processes (each sets up its own channel's solver)."""
+    """Channels in ``workers`` processes, started fresh ("spawn"; the job is pickled to them):
+    a forked child inherits thread pools without their threads (OpenEXR's, once anything in the
+    process wrote an EXR with it, e.g. rig.frames; OpenMP's) and deadlocks in them."""
     import multiprocessing as mp
 
-    global _JOB, _COUNTER
-    ctx = mp.get_context("fork")
+    ctx = mp.get_context("spawn")
     counter = ctx.Value("i", 0)
-    _JOB, _COUNTER = job, counter
-    try:
-        with ctx.Pool(workers) as pool:
-            res = pool.map_async(_worker, list(per_channel.items()), chunksize=1)
-            start = bar.n
-            while not res.ready():
-                res.wait(0.5)
-                bar.n = start + counter.value
-                bar.refresh()
-            out = res.get()
-    finally:
-        _JOB, _COUNTER = None, None
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(job, counter)) as pool:
+        res = pool.map_async(_worker, list(per_channel.items()), chunksize=1)
+        start = bar.n
+        while not res.ready():
+            res.wait(0.5)
+            bar.n = start + counter.value
+            bar.refresh()
+        out = res.get()
     bar.n = start + counter.value
     bar.refresh()
     return out
