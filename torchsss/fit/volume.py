@@ -21,7 +21,7 @@ whose parameters are kept (as the hierarchical fit's ``select = "validation"``).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 
@@ -46,7 +46,6 @@ class VolumeFitConfig:
     optimizer: str = "adam"
     adam_eps: float = 1e-8
     seed: int = 0
-    history: dict = field(default_factory=dict)
 
 
 def _batch(gen, train, k):

@@ -47,7 +47,7 @@ import torch
 from torchsss._checks import TorchSSSValueError
 
 __all__ = ["DiffusionOperator", "Assembled", "Multigrid", "pcg", "boundary_faces",
-           "VCycle", "DiffusionSolveError", "FACE_DIRECTIONS"]
+           "VCycle", "DiffusionSolveError", "FACE_DIRECTIONS", "csr_to_scipy"]
 
 #: the six face directions ``(axis, sign)``, in the order boundary faces are listed
 FACE_DIRECTIONS = ((0, -1), (0, 1), (1, -1), (1, 1), (2, -1), (2, 1))
@@ -97,17 +97,6 @@ def _face_pairs(inside: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(ii), np.concatenate(jj)
 
 
-def _csr(rows: np.ndarray, cols: np.ndarray, vals, n_rows: int, n_cols: int,
-         device=None, dtype=torch.float64) -> torch.Tensor:
-    """A torch CSR tensor from COO triplets (duplicates summed)."""
-    import scipy.sparse as sp
-
-    m = sp.csr_matrix((np.asarray(vals, np.float64), (rows, cols)), shape=(n_rows, n_cols))
-    m.sum_duplicates()
-    m.sort_indices()
-    return _from_scipy(m, device, dtype)
-
-
 def _sparse_csr(crow, col, values, size, device=None) -> torch.Tensor:
     """``torch.sparse_csr_tensor`` without its "beta" notice (printed on every construction;
     CSR is what this module is built on)."""
@@ -124,7 +113,8 @@ def _from_scipy(m, device=None, dtype=torch.float64) -> torch.Tensor:
                        device)
 
 
-def _to_scipy(t: torch.Tensor):
+def csr_to_scipy(t: torch.Tensor):
+    """A torch CSR tensor as a float64 ``scipy.sparse.csr_matrix`` (values detached)."""
     import scipy.sparse as sp
 
     return sp.csr_matrix((t.values().detach().cpu().double().numpy(),
@@ -222,7 +212,7 @@ class Multigrid:
     def setup(self, K: torch.Tensor) -> VCycle:
         """The V-cycle for the CSR matrix ``K`` (its values detached; the Galerkin products are
         formed by scipy on the CPU and moved to ``K``'s device)."""
-        Ks = _to_scipy(K)
+        Ks = csr_to_scipy(K)
         dev, dt = K.device, self.dtype
         levels = []
         for P, Pt, Ps in zip(self._P, self._R, self.P, strict=True):

@@ -33,7 +33,7 @@ from scipy.spatial import cKDTree
 
 from torchsss._checks import TorchSSSValueError
 from torchsss.physics.diffusion import FACE_DIRECTIONS as _DIRS
-from torchsss.physics.diffusion import boundary_faces
+from torchsss.physics.diffusion import boundary_faces, csr_to_scipy
 
 
 def boundary_A(eta: float, method: str = "polynomial") -> float:
@@ -346,7 +346,7 @@ class DiffusionSolver:
         with torch.no_grad():
             self._K = self.op.assemble(torch.from_numpy(sa), torch.from_numpy(ss), self.A)
         self.face_g = self._K.face_g.numpy()
-        self.K = _to_scipy_csc(self._K)
+        self.K = csr_to_scipy(self._K.matrix).tocsc()
         self._lu = None
         self._perm = None
         self.factor_seconds = None
@@ -426,12 +426,6 @@ def _operator(grid: VoxelGrid, rtol: float):
     if rtol not in cache:
         cache[rtol] = DiffusionOperator(grid.inside, grid.pitch, rtol=rtol)
     return cache[rtol]
-
-
-def _to_scipy_csc(K) -> sp.csc_matrix:
-    M = K.matrix
-    return sp.csr_matrix((M.values().numpy(), M.col_indices().numpy(), M.crow_indices().numpy()),
-                         shape=tuple(M.shape)).tocsc()
 
 
 __all__ = ["VoxelGrid", "DiffusionSolver", "nested_dissection", "boundary_A"]
