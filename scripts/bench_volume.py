@@ -40,7 +40,7 @@ def main(argv=None) -> int:
 
     from torchsss.data.dataset import ImpulseDataset
     from torchsss.fit.loop import load_impulses, make_split, validation_split
-    from torchsss.fit.volume import VolumeFitConfig, fit_volume, volume_errors
+    from torchsss.fit.volume import VolumeConfig, fit_volume, volume_errors
     from torchsss.model.volume import VolumePrior
     from torchsss.simulate import ground_truth
 
@@ -63,7 +63,7 @@ def main(argv=None) -> int:
                         np.exp(np.log(sim.texel_sigma_s_prime).mean(1)), sim.field.eta)
         m.log_eta_minus_1.data.fill_(float(np.log(sim.field.eta - 1.0)))
     else:
-        cfg = VolumeFitConfig(homogeneous_steps=a.homogeneous_steps, steps=a.steps, lr=a.lr,
+        cfg = VolumeConfig(homogeneous_steps=a.homogeneous_steps, steps=a.steps, lr=a.lr,
                               tv_weight=a.tv_weight, batch_size=a.batch_size)
         hist = fit_volume(m, data, tr, cfg, validation=val)
     fit_s = time.perf_counter() - t0

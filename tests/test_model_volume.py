@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from torchsss.fit.loop import ImpulseData
-from torchsss.fit.volume import VolumeFitConfig, fit_volume, volume_errors
+from torchsss.fit.volume import VolumeConfig, fit_volume, volume_errors
 from torchsss.geometry.atlas import build_atlas
 from torchsss.model.volume import VolumePrior
 from torchsss.simulate.capture import load_object
@@ -115,7 +115,7 @@ def test_an_inclusion_is_recovered_and_predicts_held_out_hits(slab):
     train, hold = list(range(0, 22)), list(range(22, 28))
     m = VolumePrior(sim.grid, sim.atlas, [635.0], [BASE[0]], [BASE[1]], eta=1.4)
     start = float(np.mean(volume_errors(m, data, hold)["rel_l2_truth"]))
-    hist = fit_volume(m, data, train, VolumeFitConfig(homogeneous_steps=0, steps=300, lr=0.01,
+    hist = fit_volume(m, data, train, VolumeConfig(homogeneous_steps=0, steps=300, lr=0.01,
                                                       tv_weight=1e-3, batch_size=22))
     volume = float(np.mean(volume_errors(m, data, hold)["rel_l2_truth"]))
     assert hist["loss"][-1] < 0.3 * hist["loss"][0], (hist["loss"][0], hist["loss"][-1])
@@ -127,3 +127,108 @@ def test_an_inclusion_is_recovered_and_predicts_held_out_hits(slab):
     sa = m.log_sigma_a.detach()[0].exp().numpy()
     inside, outside = sa[(r < 1.2) & top].mean(), sa[(r > 2.5) & top].mean()
     assert inside > 3.0 * outside, (inside, outside)  # measured 0.092 vs 0.019 (truth 0.16 / 0.02)
+
+
+# -- from the volume to the hierarchical model (issue 17, part 3) ------------------------------
+@dataclass(frozen=True)
+class TwoLayers(MaterialField):
+    """sigma_a 0.05 in the top millimetre, 0.01 below; sigma_s' 1.2 over 0.8."""
+
+    def _evaluate(self, p):
+        top = p[:, 2] > 0.5  # the 10 x 10 x 3 mm plate spans z in [-1.5, 1.5]
+        return (np.where(top, 0.05, 0.01)[None], np.where(top, 1.2, 0.8)[None])
+
+
+@pytest.fixture(scope="module")
+def coarse_plate():
+    """A coarse 10 x 10 x 3 mm plate (few vertices: one solve each) at 1 texel/mm."""
+    mesh, _ = load_object("plate", size_mm=10.0, n_faces=200)
+    atlas = build_atlas(mesh, 1.0)
+    grid = VoxelGrid.from_mesh(mesh, 0.5)
+    return mesh, atlas, grid
+
+
+def _volume_and_model(coarse_plate, field=None):
+    from torchsss.model import build_transfer
+
+    _, atlas, grid = coarse_plate
+    vol = VolumePrior(grid, atlas, [635.0], [BASE[0]], [BASE[1]], eta=1.4, dtype=torch.float64,
+                      rtol=1e-10)
+    if field is not None:
+        sa, ss = field(grid.centers)
+        with torch.no_grad():
+            vol.log_sigma_a.copy_(torch.as_tensor(np.log(sa)))
+            vol.log_sigma_s_prime.copy_(torch.as_tensor(np.log(ss)))
+    model = build_transfer(atlas, [0.003], [2.0], 1.5, kernel_size=5, pair_residual=True)
+    return vol, model.double()
+
+
+def test_far_throughput_is_the_volumes_vertex_to_vertex_solve(coarse_plate):
+    """T(u, v) of the built model equals the reciprocal mean of the volume's exitance at v for a
+    source at u and back, computed here with a direct solve (scipy) and a loop over texels."""
+    import scipy.sparse.linalg as spla
+
+    from torchsss.model.volume import hierarchical_from_volume
+    from torchsss.physics.diffusion import csr_to_scipy
+
+    vol, model = _volume_and_model(coarse_plate, TwoLayers("two", 1.4, (635.0,), 0))
+    info = hierarchical_from_volume(vol, model, batch=16)
+    g = model.global_
+    assert info["solves"] == g.n_vertices
+    sim = vol.exact
+    K = csr_to_scipy(vol.assemble(0).matrix.detach()).tocsc()
+    pos = sim.positions
+    verts = g.vertices.numpy()
+    tv, tw, ta = g.texel_vertices.numpy(), g.texel_weights.numpy(), g.texel_area.numpy()
+    rng = np.random.default_rng(0)
+    T = g.values().detach()[0].numpy()
+
+    @torch.no_grad()
+    def vertex_exitance(u):
+        """Exitance at every vertex for a unit source under the texel nearest vertex u."""
+        t = int(np.argmin(np.linalg.norm(pos - verts[u], axis=1)))
+        q = sim.sources(0)[:, t].toarray()[:, 0]
+        phi = spla.spsolve(K, q)
+        M = vol._readout(vol.assemble(0), torch.as_tensor(phi)[:, None]).numpy()[:, 0]
+        num, den = np.zeros(len(verts)), np.zeros(len(verts))
+        for k in range(len(tv)):  # Q-weighted mean of the texels around each vertex
+            for s in range(3):
+                num[tv[k, s]] += tw[k, s] * ta[k] * M[k]
+                den[tv[k, s]] += tw[k, s] * ta[k]
+        return num / np.maximum(den, 1e-300)
+
+    for p in rng.choice(g.n_pairs, 3, replace=False):
+        u, v = int(g.pair_u[p]), int(g.pair_v[p])
+        ref = 0.5 * (vertex_exitance(u)[v] + vertex_exitance(v)[u])
+        assert abs(T[p] - ref) <= 1e-6 * ref, (p, T[p], ref)
+
+
+def test_maps_come_from_the_volumes_top_layer(coarse_plate):
+    from torchsss.model.volume import hierarchical_from_volume
+
+    vol, model = _volume_and_model(coarse_plate, TwoLayers("two", 1.4, (635.0,), 0))
+    hierarchical_from_volume(vol, model)
+    top = vol.exact.normals[:, 2] > 0.9
+    sa = model.prior.log_sigma_a.detach()[0].exp().numpy()
+    ss = model.prior.log_sigma_s_prime.detach()[0].exp().numpy()
+    np.testing.assert_allclose(sa[top], 0.05, rtol=1e-6)
+    np.testing.assert_allclose(ss[top], 1.2, rtol=1e-6)
+    bottom = vol.exact.normals[:, 2] < -0.9
+    np.testing.assert_allclose(sa[bottom], 0.01, rtol=1e-6)
+    assert abs(float(model.prior.eta()) - 1.4) < 1e-9
+
+
+def test_building_needs_a_pair_residual_and_the_same_texels(coarse_plate):
+    from torchsss.model import build_transfer
+    from torchsss.model.volume import hierarchical_from_volume
+
+    vol, _ = _volume_and_model(coarse_plate)
+    _, atlas, _ = coarse_plate
+    bare = build_transfer(atlas, [0.003], [2.0], 1.5, kernel_size=5, pair_residual=False)
+    with pytest.raises(ValueError, match="needs a pair residual"):
+        hierarchical_from_volume(vol, bare)
+    mesh, _ = load_object("plate", size_mm=10.0, n_faces=200)
+    other = build_transfer(build_atlas(mesh, 2.0), [0.003], [2.0], 1.5, kernel_size=5,
+                           pair_residual=True)
+    with pytest.raises(ValueError, match="share the atlas's valid texels"):
+        hierarchical_from_volume(vol, other)

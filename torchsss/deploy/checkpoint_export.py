@@ -92,6 +92,19 @@ def _export(model, ckpt, ckpt_path, out, mesh, atlas, data, tol, opset, fold, sa
     return export_onnx(model, out, mesh=mesh, atlas=atlas,
                        wavelengths_nm=data.get("wavelengths_nm"), fold=fold,
                        metadata={"checkpoint": Path(ckpt_path).name,
+                                 "prior": _prior_description(ckpt),
                                  "checkpoint_step": int(ckpt.get("step", 0)),
                                  "fit_data_manifest_sha256": data.get("manifest_sha256")},
                        **kw)
+
+
+def _prior_description(ckpt) -> dict:
+    """Which physical prior made the model: ``local`` (a profile evaluated with the coefficients
+    of a path's two ends) or ``diffusion`` (the far throughput from the solves of a fitted
+    volume), with the profile and, for the volume, its voxels and reference medium."""
+    m = (ckpt.get("config") or {}).get("model") or {}
+    out = {"kind": m.get("prior", "local"), "profile": m.get("profile")}
+    vol = (ckpt.get("history") or {}).get("volume")
+    if out["kind"] == "diffusion" and vol:
+        out.update({k: vol.get(k) for k in ("voxels", "voxel_mm", "reference", "eta", "file")})
+    return out

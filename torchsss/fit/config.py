@@ -27,6 +27,8 @@ __all__ = [
     "OptimConfig",
     "LossConfig",
     "RegularizationConfig",
+    "VolumeConfig",
+    "PRIORS",
     "FitConfigError",
     "load_config",
     "merge_config",
@@ -37,6 +39,7 @@ __all__ = [
 
 LOSS_FORMS = ("asinh", "energy", "both")
 SELECT_MODES = ("validation", "last")
+PRIORS = ("local", "diffusion")
 LOCAL_RADIUS_MM = 3.0  # the automatic local kernel reaches this far from the hit
 MAX_AUTO_KERNEL = 15
 
@@ -72,6 +75,14 @@ class ModelConfig:
     from, and with ``optim.select = "validation"`` can fall back to, the best homogeneous model;
     ``material`` starts from the preset (on the model's own data the maps then recover faster:
     tests/test_fit.py, < 0.03 instead of 0.080 after 150 steps).
+
+    ``prior``: ``local`` (default) evaluates the profile with the coefficients of a path's two
+    ends; ``diffusion`` first fits a volume of per-voxel coefficients (voxels of ``voxel_mm``,
+    0 = the median texel pitch) under the heterogeneous diffusion equation (``[volume]``,
+    :mod:`torchsss.fit.volume`) and builds the model from its solves
+    (:func:`torchsss.model.volume.hierarchical_from_volume`: the far throughput ``T`` as fixed
+    pair residuals, the maps from the volume's top layer), then fits the learned corrections on
+    top for ``optim.steps`` steps (no homogeneous start).
     """
 
     material: str = "marble"
@@ -94,6 +105,8 @@ class ModelConfig:
     profile: str = "robin"
     learn_eta: bool = True
     init: str = "homogeneous"
+    prior: str = "local"
+    voxel_mm: float = 0.0
 
 
 @dataclass
@@ -164,6 +177,38 @@ class RegularizationConfig:
 
 
 @dataclass
+class VolumeConfig:
+    """The volume fit of ``model.prior = "diffusion"`` (``[volume]``; :func:`fit_volume`).
+
+    ``homogeneous_steps`` Adam steps move every voxel of a channel together (the best
+    homogeneous medium under the diffusion solve; with ``rereference`` the near-field
+    reference and the sources' depth follow it half-way and at the end), then ``steps`` per-voxel
+    steps with total variation ``tv_weight`` (smoothing ``tv_eps``, log units) on the log maps;
+    a validation share of the training hits scores the volume every ``select_every`` steps and
+    the best is kept. ``fit_eta``: fit eta in the homogeneous stage (off: measured on a veined
+    plate, eta fitted with the moving reference drifted from 1.5 to 1.15 and the held-out error
+    tripled; eta stays at ``model.eta`` or the preset's). ``dtype`` of the solves, ``rtol`` of
+    their conjugate gradient. ``optimizer``: ``adam`` or ``sgd`` (momentum 0.9).
+    """
+
+    homogeneous_steps: int = 60
+    steps: int = 0
+    batch_size: int = 12
+    lr_homogeneous: float = 0.05
+    lr: float = 0.01
+    tv_weight: float = 1e-3
+    tv_eps: float = 1e-2
+    select_every: int = 20
+    rereference: bool = True
+    fit_eta: bool = False
+    optimizer: str = "adam"
+    adam_eps: float = 1e-8
+    dtype: str = "float32"
+    rtol: float = 1e-5
+    seed: int = 0
+
+
+@dataclass
 class FitConfig:
     """Everything a fit depends on; ``FIT.toml`` holds any subset (unknown keys are an error).
 
@@ -184,6 +229,7 @@ class FitConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     regularization: RegularizationConfig = field(default_factory=RegularizationConfig)
+    volume: VolumeConfig = field(default_factory=VolumeConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -285,6 +331,28 @@ def _validate(cfg: FitConfig, source: str) -> None:
             bad(f"optim.{k}", "be > 0", getattr(o, k))
     if not 0 < o.lr_final_fraction <= 1:
         bad("optim.lr_final_fraction", "lie in (0, 1]", o.lr_final_fraction)
+    if m.prior not in PRIORS:
+        bad("model.prior", f"be one of {list(PRIORS)}", m.prior)
+    if m.voxel_mm < 0 or not math.isfinite(m.voxel_mm):
+        bad("model.voxel_mm", "be >= 0 (0 = the median texel pitch)", m.voxel_mm)
+    v = cfg.volume
+    for k in ("homogeneous_steps", "steps"):
+        if getattr(v, k) < 0:
+            bad(f"volume.{k}", "be >= 0", getattr(v, k))
+    for k in ("batch_size", "select_every"):
+        if getattr(v, k) < 1:
+            bad(f"volume.{k}", "be >= 1", getattr(v, k))
+    for k in ("lr_homogeneous", "lr", "tv_eps", "adam_eps"):
+        if not (getattr(v, k) > 0 and math.isfinite(getattr(v, k))):
+            bad(f"volume.{k}", "be a finite number > 0", getattr(v, k))
+    if not (v.tv_weight >= 0 and math.isfinite(v.tv_weight)):
+        bad("volume.tv_weight", "be a finite number >= 0", v.tv_weight)
+    if not 0 < v.rtol < 1:
+        bad("volume.rtol", "lie in (0, 1)", v.rtol)
+    if v.optimizer not in ("adam", "sgd"):
+        bad("volume.optimizer", "be one of ['adam', 'sgd']", v.optimizer)
+    if v.dtype not in ("float32", "float64"):
+        bad("volume.dtype", "be float32 or float64", v.dtype)
     if m.init not in ("homogeneous", "material"):
         bad("model.init", "be one of ['homogeneous', 'material']", m.init)
     if o.init_steps < 0:

@@ -254,7 +254,8 @@ def build_model(atlas, config: FitConfig, channels: int) -> tuple[HierarchicalTr
         far_radius_mm=m.far_radius_mm or None,
         homogeneous=m.homogeneous,
         residuals=m.residuals,
-        pair_residual=m.pair_residual and m.residuals,
+        # the diffusion prior's far throughput lives in the pair residual (fixed, not learned)
+        pair_residual=(m.pair_residual and m.residuals) or m.prior == "diffusion",
         vertex_residual=m.vertex_residual and m.residuals,
         texel_residual=m.texel_residual and m.residuals,
         texel_factor=m.texel_factor and m.residuals,
@@ -266,6 +267,8 @@ def build_model(atlas, config: FitConfig, channels: int) -> tuple[HierarchicalTr
     )
     if not m.learn_eta:
         model.prior.log_eta_minus_1.requires_grad_(False)
+    if m.prior == "diffusion":
+        model.global_.pair_residual.requires_grad_(False)
     return model, build_description(model)
 
 
@@ -328,7 +331,7 @@ def _batch(step: int, n: int, batch_size: int, seed: int) -> torch.Tensor:
 
 def _optimizer(model: HierarchicalTransfer, cfg: FitConfig) -> torch.optim.Optimizer:
     phys = [p for p in model.physical_parameters() if p.requires_grad]
-    res = model.residual_parameters()
+    res = [p for p in model.residual_parameters() if p.requires_grad]
     groups = [{"params": phys, "lr": cfg.optim.lr * cfg.optim.lr_maps_scale, "scale":
                cfg.optim.lr_maps_scale, "name": "physical"}]
     if res:
@@ -435,7 +438,7 @@ def homogeneous_start(model: HierarchicalTransfer, data: ImpulseData, train, con
 
 def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, train=None,
         holdout=None, out=None, build=None, data_info=None, resume_from: dict | None = None,
-        progress: bool = True, callback=None) -> FitResult:
+        progress: bool = True, callback=None, started: dict | None = None) -> FitResult:
     """Fit ``model`` to ``data`` (``ImpulseData``) with ``config``.
 
     Args:
@@ -445,6 +448,9 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
         data_info: plain dict stored under ``data`` in the checkpoint (dataset paths, hashes).
         resume_from: a checkpoint dict (``read_checkpoint``) to continue from.
         callback: ``callback(step, model, history)`` after every step (``step`` = steps done).
+        started: the summary of a start made before (``fit.volume.volume_start`` of
+            ``model.prior = "diffusion"``): kept as ``history["volume"]``; the homogeneous start
+            is then skipped (the model arrives with its physical side set).
 
     With ``optim.select = "validation"`` (default, not for homogeneous models) a fraction of
     the training laser positions (``validation_split``) is not trained on but scores the model
@@ -495,7 +501,10 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
         start = int(resume_from["step"])
         best = resume_from.get("selection")
     t0 = time.perf_counter()  # the fit's time includes its homogeneous start
-    if (start == 0 and cfg.model.init == "homogeneous" and cfg.optim.init_steps
+    if started is not None:
+        history["volume"] = started
+    if (start == 0 and started is None and cfg.model.prior != "diffusion"
+            and cfg.model.init == "homogeneous" and cfg.optim.init_steps
             and not model.prior.homogeneous):
         history["init_loss"] = homogeneous_start(model, data, fit_idx, cfg,
                                                  cfg.optim.init_steps, ranks)
@@ -651,7 +660,16 @@ def fit_dataset(data_dir, out, config: FitConfig | None = None, *, resume: bool 
                                      "from this data's; cannot resume")
     if env_rank() == 0:  # under torchrun, rank 0 writes it
         write_json(sp, split_doc)
+    started = None
+    if cfg.model.prior == "diffusion" and resume_from is None:
+        from torchsss.fit.volume import volume_start
+
+        say = (lambda s: print(s, file=sys.stderr, flush=True)) if (
+            progress and env_rank() == 0) else None
+        started = volume_start(model, ds, data, train, cfg, out=out,
+                               data_sha=data_info["manifest_sha256"], log=say)
     res = fit(model, data, cfg, train=train, holdout=hold, out=out, build=build,
-              data_info=data_info, resume_from=resume_from, progress=progress, callback=callback)
+              data_info=data_info, resume_from=resume_from, progress=progress, callback=callback,
+              started=started)
     res.dataset = ds
     return res

@@ -214,7 +214,8 @@ def regularization(model: HierarchicalTransfer, cfg: RegularizationConfig, edges
         if chans:
             terms["kernel_smoothness"] = cfg.kernel_smoothness * _smooth_rows(tr, edges, chans)
     if cfg.residual_size and want("residual_size"):
-        res = [q for q in model.residual_parameters() if q is not p.radial]
+        res = [q for q in model.residual_parameters()
+               if q is not p.radial and q.requires_grad]
         if res:
             terms["residual_size"] = cfg.residual_size * sum(
                 _SumSquares.apply(q) / q.numel() for q in res)

@@ -20,32 +20,22 @@ whose parameters are kept (as the hierarchical fit's ``select = "validation"``).
 
 from __future__ import annotations
 
+import hashlib
+import json
 import time
-from dataclasses import dataclass
+from pathlib import Path
 
+import numpy as np
 import torch
 
+from torchsss._checks import TorchSSSValueError
+from torchsss.fit.config import VolumeConfig
 from torchsss.fit.evaluate import relative_l2
 from torchsss.fit.objective import energy_loss
+from torchsss.io.files import atomic_path
 
-__all__ = ["VolumeFitConfig", "fit_volume", "volume_errors"]
-
-
-@dataclass
-class VolumeFitConfig:
-    homogeneous_steps: int = 40
-    steps: int = 200
-    batch_size: int = 12
-    lr_homogeneous: float = 0.05
-    lr: float = 0.01
-    tv_weight: float = 1e-3
-    tv_eps: float = 1e-2
-    select_every: int = 20
-    rereference: bool = True
-    fit_eta: bool = False  # eta fitted with the near-field reference drifts (measured: 1.5 -> 1.15)
-    optimizer: str = "adam"
-    adam_eps: float = 1e-8
-    seed: int = 0
+__all__ = ["VolumeConfig", "fit_volume", "volume_errors", "volume_start", "volume_path",
+           "save_volume", "load_volume", "volume_grid"]
 
 
 def _batch(gen, train, k):
@@ -79,14 +69,14 @@ def volume_errors(model, data, idx, far_mm: float = 2.0, chunk: int = 16) -> dic
     return {"rel_l2_observed": cat(obs), "rel_l2_truth": cat(tru), "rel_l2_truth_far": cat(far)}
 
 
-def fit_volume(model, data, train, cfg: VolumeFitConfig | None = None, *, validation=None,
+def fit_volume(model, data, train, cfg: VolumeConfig | None = None, *, validation=None,
                progress: bool = False, log=None) -> dict:
     """Fit ``model`` (a ``VolumePrior``) to the impulses ``train`` of ``data`` (``ImpulseData``).
 
     Returns the history: losses per step, the validation error per check, the selected step,
     seconds.
     """
-    cfg = cfg or VolumeFitConfig()
+    cfg = cfg or VolumeConfig()
     gen = torch.Generator().manual_seed(cfg.seed)
     t0 = time.perf_counter()
     def near():
@@ -165,3 +155,140 @@ def fit_volume(model, data, train, cfg: VolumeFitConfig | None = None, *, valida
     hist["selected_step"] = best["step"]
     hist["seconds"] = time.perf_counter() - t0
     return hist
+
+
+VOLUME_FORMAT = "torchsss-volume"
+VOLUME_VERSION = 1
+
+
+def volume_path(out) -> Path:
+    """Where ``torchsss fit`` keeps the fitted volume of checkpoint ``out``:
+    ``NAME.volume.npz`` beside ``NAME.pt``."""
+    out = Path(out)
+    return out.with_name(out.stem + ".volume.npz")
+
+
+def _volume_key(config, data_sha: str | None) -> str:
+    """What the fitted volume depends on: the model's and the volume's config, the seed and
+    split, the data (a resumed fit reuses a volume only when all of them are equal)."""
+    d = config.to_dict()
+    keep = {k: d[k] for k in ("seed", "holdout_fraction", "model", "volume")}
+    keep["optim"] = {k: d["optim"][k] for k in ("select", "validation_fraction")}
+    keep["data"] = data_sha
+    return hashlib.sha256(json.dumps(keep, sort_keys=True).encode()).hexdigest()
+
+
+def save_volume(path, volume, key: str, history: dict) -> None:
+    """Write the volume (grid, per-voxel log maps, eta, reference medium, fit history) as
+    ``.npz`` data (no pickle), atomically."""
+    g = volume.grid
+    meta = {"format": VOLUME_FORMAT, "version": VOLUME_VERSION, "key": key,
+            "wavelengths_nm": volume.wavelengths_nm, "reference": volume.reference,
+            "eta": float(volume.eta.detach()), "units": {"pitch": "mm", "origin": "mm",
+                                                         "sigma": "mm^-1"},
+            "history": {k: v for k, v in history.items() if k not in ("loss", "stage")}}
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez(tmp, meta=np.array(json.dumps(meta)), origin=g.origin, pitch=np.array(g.pitch),
+                 inside=np.packbits(g.inside.reshape(-1)), shape=np.array(g.inside.shape),
+                 log_sigma_a=volume.log_sigma_a.detach().cpu().numpy(),
+                 log_sigma_s_prime=volume.log_sigma_s_prime.detach().cpu().numpy())
+
+
+def load_volume(path) -> dict:
+    """Read :func:`save_volume`'s file: ``meta`` (dict), ``grid`` (``VoxelGrid``), the log maps
+    ``(C, n)``; a file of another format or version is an error naming it."""
+    from torchsss.simulate.diffusion import VoxelGrid
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            shape = tuple(int(s) for s in z["shape"])
+            inside = np.unpackbits(z["inside"])[:int(np.prod(shape))].astype(bool).reshape(shape)
+            out = {"meta": meta, "grid": VoxelGrid(z["origin"], float(z["pitch"]), inside),
+                   "log_sigma_a": z["log_sigma_a"], "log_sigma_s_prime": z["log_sigma_s_prime"]}
+    except (OSError, ValueError, KeyError) as exc:
+        raise TorchSSSValueError(f"load_volume(): {str(path)!r} is not a readable volume file: "
+                                 f"{exc}") from None
+    if meta.get("format") != VOLUME_FORMAT or meta.get("version") != VOLUME_VERSION:
+        raise TorchSSSValueError(f"load_volume(): {str(path)!r} must be {VOLUME_FORMAT} version "
+                                 f"{VOLUME_VERSION}; got {meta.get('format')!r} version "
+                                 f"{meta.get('version')!r}")
+    return out
+
+
+def volume_grid(dataset, voxel_mm: float = 0.0):
+    """The voxel grid of a dataset's object: its mesh welded (UV seams closed) and voxelized at
+    ``voxel_mm`` [mm] (0: the median texel pitch of its atlas)."""
+    import trimesh
+
+    from torchsss.geometry.mesh import load_mesh, weld
+    from torchsss.simulate.diffusion import VoxelGrid
+
+    mesh, _ = load_mesh(Path(dataset.root) / dataset.manifest["mesh"])
+    v, f, _ = weld(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    solid = trimesh.Trimesh(v, f, process=False)
+    if not solid.is_watertight:
+        raise TorchSSSValueError(f"volume_grid(): the dataset's mesh {dataset.manifest['mesh']!r}"
+                                 " must be closed (watertight) to hold a volume")
+    pitch = float(voxel_mm)
+    if not pitch:
+        a = np.asarray(dataset.atlas.area_mm2)[np.asarray(dataset.atlas.mask, bool)]
+        pitch = float(np.median(np.sqrt(a)))
+    return VoxelGrid.from_mesh(solid, pitch)
+
+
+def volume_start(model, dataset, data, train, config, *, out=None, data_sha=None,
+                 log=None) -> dict:
+    """``model.prior = "diffusion"``: fit a volume to the training impulses and set ``model``'s
+    physical side from its solves (:func:`torchsss.model.volume.hierarchical_from_volume`).
+
+    The volume starts from the model's initial material (``model.*``), everywhere, with the
+    ``[volume]`` settings; its validation hits are the fit's own (``validation_split``). With
+    ``out`` the fitted volume is kept as ``volume_path(out)`` (data, written atomically) and a
+    later call with the same config and data reads it back instead of fitting again (a killed
+    fit resumes there). Returns a summary for the fit's history.
+    """
+    from torchsss.fit.loop import _initial_coefficients, validation_split
+    from torchsss.model.volume import VolumePrior, hierarchical_from_volume
+
+    say = log or (lambda s: None)
+    t0 = time.perf_counter()
+    cfg, v = config, config.volume
+    fit_idx, val_idx = list(train), []
+    if cfg.optim.select == "validation":
+        fit_idx, val_idx = validation_split(data, train, cfg.optim.validation_fraction, cfg.seed)
+    sa, ss, eta = _initial_coefficients(cfg.model, model.channels)
+    key = _volume_key(cfg, data_sha)
+    path = volume_path(out) if out is not None else None
+    saved = None
+    if path is not None and path.is_file():
+        saved = load_volume(path)
+        if saved["meta"].get("key") != key:
+            raise TorchSSSValueError(f"volume_start(): {str(path)!r} holds a volume of another "
+                                     "config or data; remove it to fit a new one")
+    grid = saved["grid"] if saved else volume_grid(dataset, cfg.model.voxel_mm)
+    vol = VolumePrior(grid, dataset.atlas, dataset.wavelengths_nm, sa.tolist(), ss.tolist(), eta,
+                      dtype=getattr(torch, v.dtype), rtol=v.rtol, follow_depth=True)
+    if saved:
+        say(f"volume: read {path} ({vol.op.n} voxels)")
+        ref = saved["meta"]["reference"]
+        with torch.no_grad():
+            vol.log_sigma_a.copy_(torch.as_tensor(saved["log_sigma_a"]))
+            vol.log_sigma_s_prime.copy_(torch.as_tensor(saved["log_sigma_s_prime"]))
+            vol.log_eta_minus_1.fill_(float(np.log(saved["meta"]["eta"] - 1.0)))
+        vol.set_reference(ref["sigma_a"], ref["sigma_s_prime"], ref["eta"])
+        hist = saved["meta"]["history"]
+    else:
+        say(f"volume: {vol.op.n} voxels of {grid.pitch:g} mm, {len(fit_idx)} training / "
+            f"{len(val_idx)} validation impulses")
+        hist = fit_volume(vol, data, fit_idx, v, validation=val_idx or None, log=say)
+        if path is not None:
+            save_volume(path, vol, key, hist)
+    build = hierarchical_from_volume(vol, model, log=say)
+    return {"voxels": vol.op.n, "voxel_mm": grid.pitch, "reference": vol.reference,
+            "eta": float(vol.eta.detach()), "selected_step": hist.get("selected_step"),
+            "validation_rel_l2": hist.get("val_rel_l2"), "fit_s": hist.get("seconds"),
+            "build_s": build["seconds"], "solves": build["solves"],
+            "vertex_source_offset_mm": build["vertex_source_offset_mm"],
+            "seconds": time.perf_counter() - t0, "reused": saved is not None,
+            "file": None if path is None else path.name}

@@ -35,7 +35,7 @@ from torchsss.physics.diffusion import DiffusionOperator
 from torchsss.physics.optics import boundary_factor_A
 from torchsss.simulate.fields import MaterialField
 
-__all__ = ["VolumePrior", "ConstantField"]
+__all__ = ["VolumePrior", "ConstantField", "hierarchical_from_volume"]
 
 
 @dataclass(frozen=True)
@@ -233,3 +233,92 @@ class VolumePrior(nn.Module):
             d = x[:, i] - x[:, j]
             tv = tv + torch.sqrt(d * d + eps * eps).mean()
         return tv
+
+
+def _top_layer_voxels(volume: VolumePrior) -> np.ndarray:
+    """The voxel under each valid texel: the one holding the point a quarter pitch inside."""
+    sim = volume.exact
+    _, vox = volume.grid._tree.query(sim.positions - 0.25 * volume.grid.pitch * sim.normals)
+    return np.asarray(vox, np.int64)
+
+
+@torch.no_grad()
+def hierarchical_from_volume(volume: VolumePrior, model, *, batch: int = 48,
+                             log=None) -> dict:
+    """Set the physical side of a ``HierarchicalTransfer`` from a fitted volume (issue 17, 3).
+
+    - maps: each valid texel takes the coefficients of the voxel under it (the volume's top
+      layer; a homogeneous prior their mean), ``eta`` the volume's;
+    - far throughput ``T``: for every mesh vertex ``u`` a unit source under the valid texel
+      nearest to it (the volume's sources: one reduced mean free path deep), solved in the
+      volume, the exitance read at every vertex ``v`` as the ``Q``-weighted mean of the texel
+      responses around it, ``G(u -> v)`` [mm^-2 per unit flux]; the stored (unordered) pair takes
+      the reciprocal mean ``T(u, v) = (G(u -> v) + G(v -> u)) / 2`` and enters as the fixed
+      pair residual ``r_uv = log(T(u, v) / T_phys(u, v))`` over the model's own physical value,
+      so the exported ONNX graph carries it unchanged;
+    - the local kernels stay the profile's with the top-layer maps (within the split radius the
+      half-space solution of the local medium holds; the volume's vein crossings act on the far
+      term).
+
+    The model must have a pair residual (``build_transfer(..., pair_residual=True)``) and the
+    volume's valid texels. Every vertex costs one solve per channel (batched ``batch`` at a
+    time): 2,402 vertices x 3 channels at 153,600 voxels take minutes on 2 CPU cores. Returns
+    ``{"solves", "seconds", "vertex_source_offset_mm"}`` (the largest vertex-to-source-texel
+    distance).
+    """
+    import time
+
+    fn = "hierarchical_from_volume"
+    g = model.global_
+    if g.pair_residual is None:
+        raise TorchSSSValueError(f"{fn}(): the model needs a pair residual (build it with "
+                                 "pair_residual=True) to hold the volume's throughput")
+    if model.channels != volume.channels or not torch.equal(
+            model.valid_index.cpu(), torch.as_tensor(volume.exact.valid, dtype=torch.long)):
+        raise TorchSSSValueError(f"{fn}(): model and volume must share the atlas's valid texels "
+                                 f"and channels; got {model.n_texels} texels / {model.channels} "
+                                 f"channels and {volume.n_texels} / {volume.channels}")
+    t0 = time.perf_counter()
+    say = log or (lambda s: None)
+    dev, dt = g.vertices.device, g.pair_residual.dtype
+    # -- maps: the voxel under each texel --------------------------------------------------
+    vox = torch.as_tensor(_top_layer_voxels(volume))
+    p = model.prior
+    for dst, src in ((p.log_sigma_a, volume.log_sigma_a), (p.log_sigma_s_prime,
+                                                           volume.log_sigma_s_prime)):
+        top = src.detach()[:, vox].to(dst.dtype)
+        dst.copy_((top.mean(1, keepdim=True) if dst.shape[1] == 1 else top).to(dst.device))
+    p.log_eta_minus_1.copy_(volume.log_eta_minus_1.detach().to(p.log_eta_minus_1.dtype))
+    g.pair_residual.zero_()
+    T_phys = g.values().detach().double().cpu()  # (C, P) with the pair residual at zero
+    # -- G(u -> v): sources under the texels nearest the vertices ---------------------------
+    verts = g.vertices.detach().double().cpu()
+    pos = torch.as_tensor(volume.exact.positions)
+    src = torch.cdist(verts, pos).argmin(1)
+    offset = float((verts - pos[src]).norm(dim=1).max())
+    V, N = g.n_vertices, model.n_texels
+    # the Q-weighted mean over the texels around each vertex: weight (barycentric x area) of
+    # every (texel, corner), normalized per vertex
+    corner_v = g.texel_vertices.cpu().reshape(-1)
+    corner_t = torch.arange(N).repeat_interleave(3)
+    wa = (g.texel_weights.double() * g.texel_area.double()[:, None]).cpu().reshape(-1)
+    tot = torch.zeros(V, dtype=torch.float64).index_add_(0, corner_v, wa)
+    wn = wa / tot.clamp(min=1e-300)[corner_v]
+    u, v = g.pair_u.cpu(), g.pair_v.cpu()
+    res = torch.zeros(model.channels, u.numel(), dtype=torch.float64)
+    solves = 0
+    for c in range(model.channels):
+        K = volume.assemble(c)
+        G = torch.zeros(V, V, dtype=torch.float64)  # G[v, u]: at v from a source at u
+        for a in range(0, V, batch):
+            Q = volume.sources(c, src[a:a + batch].numpy())
+            M = volume._readout(K, volume.op.solve(K, Q)).double()  # (N, k)
+            G[:, a:a + batch] = torch.zeros(V, M.shape[1], dtype=torch.float64).index_add_(
+                0, corner_v, wn[:, None] * M[corner_t])
+            solves += Q.shape[1]
+        T = 0.5 * (G[v, u] + G[u, v])
+        res[c] = torch.log(T.clamp(min=1e-300) / T_phys[c].clamp(min=1e-300))
+        say(f"  volume -> T: channel {c} ({solves} solves, {time.perf_counter() - t0:.0f} s)")
+    g.pair_residual.copy_(res.to(device=dev, dtype=dt))
+    return {"solves": solves, "seconds": time.perf_counter() - t0,
+            "vertex_source_offset_mm": offset}
