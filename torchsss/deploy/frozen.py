@@ -93,7 +93,7 @@ class FrozenTransfer(nn.Module):
         with torch.no_grad():
             self.eta = float(model.prior.eta())
             loc, glob = model.local, model.global_
-            Wk = loc.weights()  # (C, N, k^2), zero off the near entries
+            Wk = model.local_weights()  # (C, N, k^2), zero off the near entries
             T = glob.values()  # (C, P)
             rho = model.modulation.rho()  # (C, N)
             dev = vi.device

@@ -82,6 +82,7 @@ def build_description(model: HierarchicalTransfer) -> dict:
         "footprint_samples": loc.footprint_samples,
         "learn_eta": bool(p.log_eta_minus_1.requires_grad),
         "profile": p.profile,
+        "handoff": model.handoff,
     }
 
 
@@ -109,6 +110,7 @@ def model_from_checkpoint(ckpt: dict) -> HierarchicalTransfer:
                 s["global_.pair_u"], s["global_.pair_v"],
                 pair_residual=bool(b["pair_residual"]), vertex_residual=bool(b["vertex_residual"]),
                 check_pattern=False,
+                min_pair_distance_mm=0.0 if b.get("handoff", "split") == "exact" else None,
             )
             loc = LocalTransfer(
                 prior, s["local.valid_index"], ts, s["local.position"], s["local.area"],
@@ -120,7 +122,8 @@ def model_from_checkpoint(ckpt: dict) -> HierarchicalTransfer:
                                     learnable=bool(b["modulation"]))
         finally:
             torch.set_default_dtype(old)
-        model = HierarchicalTransfer(glob, loc, mod)
+        # checkpoints written before the exact handoff carry no key: they split
+        model = HierarchicalTransfer(glob, loc, mod, handoff=str(b.get("handoff", "split")))
         model.load_state_dict(s, strict=True)
     except (KeyError, RuntimeError, ValueError) as exc:
         msg = exc.args[0] if exc.args else repr(exc)

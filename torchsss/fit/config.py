@@ -82,7 +82,9 @@ class ModelConfig:
     :mod:`torchsss.fit.volume`) and builds the model from its solves
     (:func:`torchsss.model.volume.hierarchical_from_volume`: the far throughput ``T`` as fixed
     pair residuals, the maps from the volume's top layer), then fits the learned corrections on
-    top for ``optim.steps`` steps (no homogeneous start).
+    top for ``optim.steps`` steps (no homogeneous start). ``handoff``: ``exact`` (default) or
+    ``split`` (``build_transfer``): how the global and the local term share the neighbourhood
+    of the split radius.
     """
 
     material: str = "marble"
@@ -107,6 +109,7 @@ class ModelConfig:
     init: str = "homogeneous"
     prior: str = "local"
     voxel_mm: float = 0.0
+    handoff: str = "exact"
 
 
 @dataclass
@@ -331,6 +334,8 @@ def _validate(cfg: FitConfig, source: str) -> None:
             bad(f"optim.{k}", "be > 0", getattr(o, k))
     if not 0 < o.lr_final_fraction <= 1:
         bad("optim.lr_final_fraction", "lie in (0, 1]", o.lr_final_fraction)
+    if m.handoff not in ("split", "exact"):
+        bad("model.handoff", "be one of ['split', 'exact']", m.handoff)
     if m.prior not in PRIORS:
         bad("model.prior", f"be one of {list(PRIORS)}", m.prior)
     if m.voxel_mm < 0 or not math.isfinite(m.voxel_mm):

@@ -264,6 +264,7 @@ def build_model(atlas, config: FitConfig, channels: int) -> tuple[HierarchicalTr
         footprint_samples=m.footprint_samples,
         max_pairs=m.max_pairs or None,
         profile=m.profile,
+        handoff=m.handoff,
     )
     if not m.learn_eta:
         model.prior.log_eta_minus_1.requires_grad_(False)

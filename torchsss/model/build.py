@@ -96,6 +96,7 @@ def build_transfer(
     footprint_samples: int = 4,
     max_pairs: int | None = None,
     profile: str = "robin",
+    handoff: str = "exact",
 ) -> HierarchicalTransfer:
     """Build a ``HierarchicalTransfer`` on an ``Atlas`` with constant initial coefficients.
 
@@ -112,6 +113,10 @@ def build_transfer(
             set one by one.
         max_pairs: raise if the pattern would hold more pairs.
         profile: the prior's radial profile (``torchsss.physics.profiles.PROFILES``).
+        handoff: ``exact`` (default): the global pattern holds every vertex pair and the local
+            kernels give back its share inside their window (``HierarchicalTransfer``); ``split``:
+            the pattern drops the pairs within the split radius (the global term is then up to
+            3x low just beyond it, measured on a 40 mm plate at 0.5 mm texels).
     """
     fn = "build_transfer"
     if kernel_size < 1 or kernel_size % 2 == 0:
@@ -129,8 +134,13 @@ def build_transfer(
             f"{fn}(): far_radius_mm must exceed split_radius_mm={split_radius_mm:g}; got "
             f"{far_radius_mm}"
         )
+    from torchsss.model.hierarchical import HANDOFFS
+
+    if handoff not in HANDOFFS:
+        raise TorchSSSValueError(f"{fn}(): handoff must be one of {list(HANDOFFS)}; got "
+                                 f"{handoff!r}")
     u, v, d = _pairs(verts, far_radius_mm)
-    keep = d > split_radius_mm
+    keep = d > (split_radius_mm if handoff == "split" else 0.0)
     u, v = u[keep], v[keep]
     if max_pairs is not None and u.numel() > max_pairs:
         raise TorchSSSValueError(
@@ -158,6 +168,7 @@ def build_transfer(
         prior, geo["valid_index"], geo["texture_size"], geo["texel_vertices"],
         geo["texel_weights"], geo["area"], verts, u, v,
         pair_residual=opt["pair"], vertex_residual=opt["vertex"],
+        min_pair_distance_mm=None if handoff == "split" else 0.0,
     )
     loc = LocalTransfer(
         prior, geo["valid_index"], geo["texture_size"], geo["position"], geo["area"], nb,
@@ -167,7 +178,7 @@ def build_transfer(
     mod = ModulationTexture(
         geo["valid_index"], geo["texture_size"], prior.channels, learnable=opt["modulation"]
     )
-    return HierarchicalTransfer(glob, loc, mod)
+    return HierarchicalTransfer(glob, loc, mod, handoff=handoff)
 
 
 def _pairs(verts: torch.Tensor, radius: float):

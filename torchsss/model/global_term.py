@@ -74,6 +74,10 @@ class GlobalTransfer(TexelSpace):
         pair_u, pair_v: ``(P,)`` long, each unordered pair once (``u != v``); every pair must be
             farther apart than ``prior.split_radius_mm``.
         pair_residual: learn a log residual per pair and channel.
+        min_pair_distance_mm: every pair must be farther apart than this (default the split
+            radius: the local term owns nearer pairs; 0 for the exact handoff of
+            ``HierarchicalTransfer(handoff="exact")``, which takes the global term's share out of
+            the local window instead).
         vertex_residual: learn a log residual ``a_u`` per vertex and channel (``T *= e^{a_u+a_v}``).
 
     ``values()`` returns ``T`` per channel and pair ``(C, P)`` [mm^-2]; ``forward(E)`` maps a
@@ -95,6 +99,7 @@ class GlobalTransfer(TexelSpace):
         pair_residual: bool = True,
         vertex_residual: bool = True,
         check_pattern: bool = True,
+        min_pair_distance_mm: float | None = None,
     ):
         super().__init__()
         fn = "GlobalTransfer"
@@ -143,10 +148,14 @@ class GlobalTransfer(TexelSpace):
         self.register_buffer("pair_v", hi)
         self.n_vertices = V
         self._derive()
-        if lo.numel() and float(self.pair_dist.min()) <= prior.split_radius_mm:
+        dmin = prior.split_radius_mm if min_pair_distance_mm is None else float(
+            min_pair_distance_mm)
+        self.min_pair_distance_mm = dmin
+        if lo.numel() and float(self.pair_dist.min()) <= dmin:
+            what = (f"split_radius_mm={dmin:g} (the local term owns nearer pairs)"
+                    if min_pair_distance_mm is None else f"min_pair_distance_mm={dmin:g}")
             raise TorchSSSValueError(
-                f"{fn}(): every pair must be farther apart than split_radius_mm="
-                f"{prior.split_radius_mm:g} (the local term owns nearer pairs); got a pair at "
+                f"{fn}(): every pair must be farther apart than {what}; got a pair at "
                 f"{float(self.pair_dist.min()):.4g} mm"
             )
         C, P = prior.channels, lo.numel()

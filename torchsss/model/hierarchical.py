@@ -46,7 +46,9 @@ from torchsss.model.local_term import LocalTransfer
 from torchsss.model.prior import PhysicalPrior
 from torchsss.model.texel_space import check_texture
 
-__all__ = ["HierarchicalTransfer"]
+__all__ = ["HierarchicalTransfer", "HANDOFFS"]
+
+HANDOFFS = ("split", "exact")
 
 
 class HierarchicalTransfer(nn.Module):
@@ -59,10 +61,14 @@ class HierarchicalTransfer(nn.Module):
     """
 
     def __init__(
-        self, global_: GlobalTransfer, local: LocalTransfer, modulation: ModulationTexture
+        self, global_: GlobalTransfer, local: LocalTransfer, modulation: ModulationTexture,
+        *, handoff: str = "split",
     ):
         super().__init__()
         fn = "HierarchicalTransfer"
+        if handoff not in HANDOFFS:
+            raise TorchSSSValueError(f"{fn}(): handoff must be one of {list(HANDOFFS)}; got "
+                                     f"{handoff!r}")
         if global_.prior is not local.prior:
             raise TorchSSSValueError(
                 f"{fn}(): global_ and local must share one PhysicalPrior (one split radius)"
@@ -87,6 +93,77 @@ class HierarchicalTransfer(nn.Module):
         local.release_prior()
         self.local = local
         self.modulation = modulation
+        self.handoff = handoff
+        if handoff == "exact":
+            self._derive_handoff()
+
+    # -- the exact handoff between the terms ------------------------------------------------
+    def _derive_handoff(self) -> None:
+        """For every near kernel entry ``(t, j)`` (source ``s`` = the neighbour in slot ``j``),
+        the vertex pairs ``(a, b)`` of the global pattern that carry flux from ``s`` to ``t``
+        (``a`` a corner of ``t``'s triangle, ``b`` of ``s``'s, ``a != b``) and their weights
+        ``P_ta P_sb``: the global term's share of the entry, ``C[t, j] = sum_ab P_ta T(a, b)
+        P_sb``, which the local kernel gives back (``local_weights``)."""
+        g, loc = self.global_, self.local
+        V, K2 = g.n_vertices, loc.kernel_size**2
+        t, j = torch.nonzero(loc.near, as_tuple=True)
+        if g.n_pairs == 0:  # no global pairs: nothing to give back
+            t, j = t[:0], j[:0]
+        src = loc.table[t, j]
+        a = g.texel_vertices[t][:, :, None].expand(-1, 3, 3)
+        b = g.texel_vertices[src][:, None, :].expand(-1, 3, 3)
+        w = g.texel_weights[t][:, :, None] * g.texel_weights[src][:, None, :]
+        key = torch.minimum(a, b) * V + torch.maximum(a, b)
+        gkey = g.pair_u * V + g.pair_v
+        order = torch.argsort(gkey)
+        skey = gkey[order]
+        pos = torch.searchsorted(skey, key.reshape(-1)).clamp(max=max(skey.numel() - 1, 0))
+        found = (skey[pos] == key.reshape(-1)) & (a != b).reshape(-1) & (w.reshape(-1) > 0)
+        pair = torch.where(found, order[pos], torch.zeros_like(pos))
+        self.register_buffer("ho_flat", t * K2 + j, persistent=False)  # sorted (row-major)
+        self.register_buffer("ho_t", t, persistent=False)
+        self.register_buffer("ho_pair", pair.reshape(-1, 9).to(torch.int32), persistent=False)
+        self.register_buffer("ho_weight", torch.where(found, w.reshape(-1), torch.zeros_like(
+            w.reshape(-1))).reshape(-1, 9), persistent=False)
+
+    def handoff_values(self, T: torch.Tensor | None = None, rho: torch.Tensor | None = None,
+                       chunk: int = 1 << 20) -> torch.Tensor:
+        """``rho_t C[t, j]`` of every near entry ``(C, E)`` in ``ho_flat`` order: what the
+        global term adds inside the local window (``handoff = "exact"`` only)."""
+        T = self.global_.values() if T is None else T
+        rho = self.modulation.rho() if rho is None else rho
+        parts = []
+        for a in range(0, self.ho_pair.shape[0], chunk):
+            pr = self.ho_pair[a:a + chunk].reshape(-1).long()
+            Tv = T.index_select(1, pr).reshape(T.shape[0], -1, 9)
+            parts.append((Tv * self.ho_weight[a:a + chunk]).sum(-1))
+        h = torch.cat(parts, 1) if parts else T.new_zeros(T.shape[0], 0)
+        return h * rho.index_select(1, self.ho_t)
+
+    def local_weights(self, T: torch.Tensor | None = None,
+                      rho: torch.Tensor | None = None) -> torch.Tensor:
+        """The local kernels as applied, ``(C, N, k*k)``: the local term's own, less (with
+        ``handoff = "exact"``) the global term's share of each near entry, so that inside the
+        window the sum of the terms is the local kernel and beyond it the global term alone,
+        with every vertex pair it needs (``handoff = "split"``: the global term drops vertex
+        pairs within the split radius, is low just beyond it and adds to entries inside it)."""
+        Wk = self.local.weights()
+        if self.handoff != "exact":
+            return Wk
+        C = Wk.shape[0]
+        h = self.handoff_values(T, rho)
+        return Wk.reshape(C, -1).index_add(1, self.ho_flat, -h).reshape(Wk.shape)
+
+    def _handoff_impulse(self, texel, channel, rho) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(flat index into (n, N), -rho_t C[t, j])`` of the near entries reading each source."""
+        K2 = self.local.kernel_size**2
+        rep, t, j = self.local.source_entries(texel)
+        e = torch.searchsorted(self.ho_flat, t * K2 + j)
+        c = channel.index_select(0, rep)
+        pr = self.ho_pair.index_select(0, e).reshape(-1).long()
+        Tv = self.global_.values_at(pr, c.repeat_interleave(9)).reshape(-1, 9)
+        h = (Tv * self.ho_weight.index_select(0, e)).sum(1) * rho[c, t]
+        return rep * self.n_texels + t, -h
 
     @property
     def split_radius_mm(self) -> float:
@@ -130,8 +207,9 @@ class HierarchicalTransfer(nn.Module):
         check_texture("HierarchicalTransfer.forward", E, self.channels, self.texture_size)
         B, C, H, W = E.shape
         Ev = E.flatten(2).index_select(2, self.valid_index)
-        far = self.global_.apply_valid(Ev) * self.modulation.rho()
-        out = self.local.apply(E).flatten(2)
+        T, rho = self.global_.values(), self.modulation.rho()
+        far = self.global_.apply_valid(Ev, T) * rho
+        out = self.local.apply(E, self.local_weights(T, rho)).flatten(2)
         idx = self.valid_index.reshape(1, 1, -1).expand(B, C, -1)
         return out.scatter_add(2, idx, far).reshape(B, C, H, W)
 
@@ -157,8 +235,12 @@ class HierarchicalTransfer(nn.Module):
                 f"[0, {self.channels - 1}]"
             )
         far = self.global_.impulse_response(texel, channel)
-        rho = self.modulation.rho()[channel]
-        return far * rho + self.local.impulse_response(texel, channel)
+        rho_all = self.modulation.rho()
+        out = far * rho_all[channel] + self.local.impulse_response(texel, channel)
+        if self.handoff == "exact":
+            idx, h = self._handoff_impulse(texel, channel, rho_all)
+            out = out.reshape(-1).index_add(0, idx, h).reshape(out.shape)
+        return out
 
     def residual_parameters(self) -> list[nn.Parameter]:
         """The learned log-space corrections (zero == the physical model)."""
@@ -182,6 +264,6 @@ class HierarchicalTransfer(nn.Module):
         H, W = self.texture_size
         return (
             f"texture={H}x{W}, channels={self.channels}, "
-            f"split_radius={self.split_radius_mm:g} mm"
+            f"split_radius={self.split_radius_mm:g} mm, handoff={self.handoff}"
         )
 

@@ -246,16 +246,21 @@ class LocalTransfer(TexelSpace):
         check_texture("LocalTransfer.forward", E, self.prior.channels, self.texture_size)
         return self.apply(E)
 
+    def source_entries(self, texel: torch.Tensor):
+        """The near kernel entries that read the source texels ``texel (n,)``: ``(rep, t, j)``,
+        each entry's impulse (position in ``texel``), exit texel and slot."""
+        start = self.inv_ptr[texel]
+        count = self.inv_ptr[texel + 1] - start
+        rep = torch.repeat_interleave(torch.arange(texel.shape[0], device=texel.device), count)
+        first = torch.cumsum(count, 0) - count
+        e = torch.arange(rep.numel(), device=texel.device) - first[rep] + start[rep]
+        return rep, self.inv_t.index_select(0, e), self.inv_j.index_select(0, e)
+
     def impulse_response(self, texel: torch.Tensor, channel: torch.Tensor) -> torch.Tensor:
         """Response ``(n, N)`` [mm^-2] of the valid texels to unit flux at ``texel`` ``(n,)`` in
         ``channel`` ``(n,)``; only the kernel entries that read the source are computed."""
         n, N = texel.shape[0], self.n_texels
-        start = self.inv_ptr[texel]
-        count = self.inv_ptr[texel + 1] - start
-        rep = torch.repeat_interleave(torch.arange(n, device=texel.device), count)
-        first = torch.cumsum(count, 0) - count
-        e = torch.arange(rep.numel(), device=texel.device) - first[rep] + start[rep]
-        t, j = self.inv_t.index_select(0, e), self.inv_j.index_select(0, e)
+        rep, t, j = self.source_entries(texel)
         c, s = channel.index_select(0, rep), texel.index_select(0, rep)
         la, ls = (m.reshape(-1) for m in self.prior.texel_log_params())
         ft, fs, tj = c * N + t, c * N + s, t * self.kernel_size**2 + j
