@@ -12,7 +12,9 @@ exists), the recovered-map correlations with the truth and the fit time:
 2. the physical prior alone (per-texel sigma_a, sigma_s' maps and eta, no learned corrections);
 3. the full model (maps + the default learned log-space corrections);
 4. the oracle (simulated data only): the prior with the TRUE maps and eta, not fitted, which says
-   what the profile allows.
+   what the profile allows;
+5. the diffusion prior (``model.prior = "diffusion"``, issue 17): a volume fitted under the
+   heterogeneous diffusion equation, the model built from its solves, the corrections on top.
 
 For simulated data it also relights each model with two broad lights, a point light above the
 object and a projector casting 6 stripes on it, and prints the relative L2 error of the exitance
@@ -44,6 +46,9 @@ FULL = {}
 # The baselines: no learned corrections; the homogeneous one has one value per channel.
 PRIOR = {"model": {"residuals": False}}
 HOMOGENEOUS = {"model": {"residuals": False, "homogeneous": True}}
+# The diffusion prior (issue 17): a volume fitted under the heterogeneous diffusion equation,
+# the model built from its solves, the learned corrections on top.
+DIFFUSION = {"model": {"prior": "diffusion"}}
 INTERIOR_MM = 3.0  # "interior" hits: at least this far from an edge of their face
 
 
@@ -176,11 +181,22 @@ def run_one(name, ds, cfg, progress, relit=None):
                        len(hold), interior)
         out["relight_rel_l2"] = relight_errors(model, ds, relit)
         return out, None, data
-    res = fit(model, data, cfg, train=train, holdout=hold, build=build, progress=progress)
+    started = None
+    if cfg.model.prior == "diffusion":
+        from torchsss.fit.volume import volume_start
+
+        started = volume_start(model, ds, data, train, cfg, log=(
+            (lambda s: print(s, file=sys.stderr, flush=True)) if progress else None))
+    res = fit(model, data, cfg, train=train, holdout=hold, build=build, progress=progress,
+              started=started)
     out = _summary(name, model, evaluate(model, data, hold), res.seconds, build_s, res.steps,
                    len(train), len(hold), interior)
     out["relight_rel_l2"] = relight_errors(model, ds, relit)
     out["selected_step"] = res.history.get("selected_step")
+    if started is not None:
+        out["fit_seconds"] = res.seconds + started["seconds"]
+        out["volume"] = {k: started[k] for k in ("voxels", "voxel_mm", "fit_s", "build_s",
+                                                 "solves")}
     if truth is not None and not model.prior.homogeneous:
         vis = data.mask.any(0)
         out["maps_observed_texels"] = map_correlations(model, truth, vis)
@@ -200,7 +216,7 @@ def main(argv=None) -> int:
     ap.add_argument("--config", help="FIT.toml for the full model (baselines override it)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = config/default)")
     ap.add_argument("--report", help="write the full model's report (PNG + JSON) here")
-    ap.add_argument("--only", choices=["homogeneous", "prior", "full", "oracle"],
+    ap.add_argument("--only", choices=["homogeneous", "prior", "full", "oracle", "diffusion"],
                     action="append")
     ap.add_argument("--progress", action="store_true")
     ap.add_argument("--json", action="store_true")
@@ -228,7 +244,8 @@ def main(argv=None) -> int:
     base = load_config(args.config)
     if args.threads:
         base.threads = args.threads
-    runs = {"homogeneous": HOMOGENEOUS, "prior": PRIOR, "full": FULL, "oracle": PRIOR}
+    runs = {"homogeneous": HOMOGENEOUS, "prior": PRIOR, "full": FULL, "oracle": PRIOR,
+            "diffusion": DIFFUSION}
     results = {}
     from torchsss.fit.report import truth_maps
 

@@ -183,7 +183,8 @@ class RegularizationConfig:
 class VolumeConfig:
     """The volume fit of ``model.prior = "diffusion"`` (``[volume]``; :func:`fit_volume`).
 
-    ``homogeneous_steps`` Adam steps move every voxel of a channel together (the best
+    ``homogeneous_steps`` Adam steps (rate ``lr_homogeneous``, cosine decay to 5 %) move every
+    voxel of a channel together (the best
     homogeneous medium under the diffusion solve; with ``rereference`` the near-field
     reference and the sources' depth follow it half-way and at the end), then ``steps`` per-voxel
     steps with total variation ``tv_weight`` (smoothing ``tv_eps``, log units) on the log maps;
@@ -194,7 +195,7 @@ class VolumeConfig:
     their conjugate gradient. ``optimizer``: ``adam`` or ``sgd`` (momentum 0.9).
     """
 
-    homogeneous_steps: int = 60
+    homogeneous_steps: int = 100
     steps: int = 0
     batch_size: int = 12
     lr_homogeneous: float = 0.05

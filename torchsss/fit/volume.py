@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import time
 from pathlib import Path
 
@@ -111,6 +112,10 @@ def fit_volume(model, data, train, cfg: VolumeConfig | None = None, *, validatio
     opt = torch.optim.Adam([*maps, *eta], lr=cfg.lr_homogeneous)
     rounds = {cfg.homogeneous_steps // 2, cfg.homogeneous_steps} if cfg.rereference else set()
     for step in range(cfg.homogeneous_steps):
+        # cosine decay to 5 % of the rate: mini-batch noise settles by the end of the stage
+        f = 0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * step / max(cfg.homogeneous_steps, 1)))
+        for gr in opt.param_groups:
+            gr["lr"] = cfg.lr_homogeneous * f
         opt.zero_grad(set_to_none=True)
         loss = _loss(model, data, _batch(gen, train, cfg.batch_size))
         loss.backward()
