@@ -183,9 +183,9 @@ def run_one(name, ds, cfg, progress, relit=None):
         return out, None, data
     started = None
     if cfg.model.prior == "diffusion":
-        from torchsss.fit.volume import volume_start
+        from torchsss.fit.loop import diffusion_start
 
-        started = volume_start(model, ds, data, train, cfg, log=(
+        started = diffusion_start(model, ds, data, train, cfg, log=(
             (lambda s: print(s, file=sys.stderr, flush=True)) if progress else None))
     res = fit(model, data, cfg, train=train, holdout=hold, build=build, progress=progress,
               started=started)

@@ -7,7 +7,9 @@ Modules, in the order they import one another:
 - ``evaluate``: ``predict``, ``evaluate`` and ``relative_l2`` (used by the loop and the report);
 - ``checkpoint``: ``save_checkpoint``, ``read_checkpoint``, ``load_model`` and the format;
 - ``loop``: ``fit``, ``fit_dataset``, the impulse data (``ImpulseData``, ``load_impulses``,
-  ``make_split``) and ``build_model``;
+  ``make_split``), ``build_model`` and ``diffusion_start`` (``model.prior = "diffusion"``);
+- ``volume``: the volume prior's fit (``fit_volume``, ``volume_start``, ``save_volume`` /
+  ``load_volume``: ``NAME.volume.npz``), not imported here;
 - ``report``: ``write_report`` (PNG figures + ``report.json``); imports ``evaluate``, never the
   loop, and is not imported here (``from torchsss.fit.report import write_report``).
 

@@ -54,6 +54,7 @@ __all__ = [
     "build_model",
     "fit",
     "fit_dataset",
+    "diffusion_start",
 ]
 
 
@@ -609,6 +610,22 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
                      data=data)
 
 
+def diffusion_start(model: HierarchicalTransfer, dataset, data: ImpulseData, train,
+                    config: FitConfig, *, out=None, data_sha=None, log=None) -> dict:
+    """``model.prior = "diffusion"``: fit the volume on the training hits (less the validation
+    share the fit will use) from the config's initial material and build ``model`` from it
+    (:func:`torchsss.fit.volume.volume_start`); returns its summary for ``fit(started=...)``."""
+    from torchsss.fit.volume import volume_start
+
+    fit_idx, val_idx = list(train), []
+    if config.optim.select == "validation":
+        fit_idx, val_idx = validation_split(data, train, config.optim.validation_fraction,
+                                            config.seed)
+    initial = _initial_coefficients(config.model, model.channels)
+    return volume_start(model, dataset, data, fit_idx, val_idx, config, initial, out=out,
+                        data_sha=data_sha, log=log)
+
+
 def fit_dataset(data_dir, out, config: FitConfig | None = None, *, resume: bool = False,
                 progress: bool = True, callback=None) -> FitResult:
     """Fit a model to the impulse dataset in ``data_dir``; write ``out`` and the split file.
@@ -663,12 +680,10 @@ def fit_dataset(data_dir, out, config: FitConfig | None = None, *, resume: bool 
         write_json(sp, split_doc)
     started = None
     if cfg.model.prior == "diffusion" and resume_from is None:
-        from torchsss.fit.volume import volume_start
-
         say = (lambda s: print(s, file=sys.stderr, flush=True)) if (
             progress and env_rank() == 0) else None
-        started = volume_start(model, ds, data, train, cfg, out=out,
-                               data_sha=data_info["manifest_sha256"], log=say)
+        started = diffusion_start(model, ds, data, train, cfg, out=out,
+                                  data_sha=data_info["manifest_sha256"], log=say)
     res = fit(model, data, cfg, train=train, holdout=hold, out=out, build=build,
               data_info=data_info, resume_from=resume_from, progress=progress, callback=callback,
               started=started)

@@ -242,27 +242,25 @@ def volume_grid(dataset, voxel_mm: float = 0.0):
     return VoxelGrid.from_mesh(solid, pitch)
 
 
-def volume_start(model, dataset, data, train, config, *, out=None, data_sha=None,
-                 log=None) -> dict:
+def volume_start(model, dataset, data, fit_idx, val_idx, config, initial, *, out=None,
+                 data_sha=None, log=None) -> dict:
     """``model.prior = "diffusion"``: fit a volume to the training impulses and set ``model``'s
     physical side from its solves (:func:`torchsss.model.volume.hierarchical_from_volume`).
 
-    The volume starts from the model's initial material (``model.*``), everywhere, with the
-    ``[volume]`` settings; its validation hits are the fit's own (``validation_split``). With
+    The volume starts from ``initial = (sigma_a (C,), sigma_s_prime (C,), eta)`` everywhere,
+    with the ``[volume]`` settings, trained on ``fit_idx`` and scored on ``val_idx`` (the fit's
+    own validation hits; ``torchsss.fit.loop.diffusion_start`` passes them). With
     ``out`` the fitted volume is kept as ``volume_path(out)`` (data, written atomically) and a
     later call with the same config and data reads it back instead of fitting again (a killed
     fit resumes there). Returns a summary for the fit's history.
     """
-    from torchsss.fit.loop import _initial_coefficients, validation_split
     from torchsss.model.volume import VolumePrior, hierarchical_from_volume
 
     say = log or (lambda s: None)
     t0 = time.perf_counter()
     cfg, v = config, config.volume
-    fit_idx, val_idx = list(train), []
-    if cfg.optim.select == "validation":
-        fit_idx, val_idx = validation_split(data, train, cfg.optim.validation_fraction, cfg.seed)
-    sa, ss, eta = _initial_coefficients(cfg.model, model.channels)
+    fit_idx, val_idx = list(fit_idx), list(val_idx)
+    sa, ss, eta = (torch.as_tensor(initial[0]), torch.as_tensor(initial[1]), float(initial[2]))
     key = _volume_key(cfg, data_sha)
     path = volume_path(out) if out is not None else None
     saved = None
