@@ -39,6 +39,13 @@ def plate(tmp_path_factory):
     return root
 
 
+@pytest.fixture(scope="module")
+def diffusion_fit(tmp_path_factory, plate):
+    """One diffusion-prior fit (4 steps), shared by the tests below."""
+    torch.set_num_threads(1)
+    return _fit(tmp_path_factory.mktemp("fit"), plate, "diffusion")
+
+
 def _fit(tmp_path, plate, prior, steps=4, name="m"):
     from torchsss.cli import main
 
@@ -57,14 +64,13 @@ def _holdout(out):
     return ck, ck["history"]["holdout_truth_rel_l2"]
 
 
-def test_diffusion_prior_fits_keeps_its_volume_and_is_scored_against_the_local_prior(tmp_path,
-                                                                                      plate):
+def test_diffusion_prior_fits_keeps_its_volume_and_is_scored_against_the_local_prior(
+        tmp_path, plate, diffusion_fit):
     from torchsss.data.dataset import ImpulseDataset
     from torchsss.fit import evaluate, load_impulses, model_from_checkpoint, read_checkpoint
     from torchsss.fit.volume import load_volume
 
-    torch.set_num_threads(1)
-    out = _fit(tmp_path, plate, "diffusion")
+    out = diffusion_fit
     ck = read_checkpoint(out)
     vol = ck["history"]["volume"]
     assert vol["voxels"] > 1000 and vol["voxel_mm"] == pytest.approx(0.5, rel=0.05)
@@ -94,14 +100,17 @@ def test_diffusion_prior_fits_keeps_its_volume_and_is_scored_against_the_local_p
     assert diff < local, (diff, local)  # measured 0.269 vs 0.281
 
 
-def test_a_restarted_fit_reuses_the_volume_and_repeats_the_result(tmp_path, plate):
+def test_a_restarted_fit_reuses_the_volume_and_repeats_the_result(tmp_path, plate,
+                                                                    diffusion_fit, capsys):
+    import shutil
+
     from torchsss.fit import read_checkpoint
 
-    torch.set_num_threads(1)
+    first = read_checkpoint(diffusion_fit)
+    (tmp_path / "m").mkdir()
+    shutil.copy(diffusion_fit.with_name("model.volume.npz"), tmp_path / "m" / "model.volume.npz")
+    # killed after the volume was written, before the fit's checkpoint: started again
     out = _fit(tmp_path, plate, "diffusion")
-    first = read_checkpoint(out)
-    out.unlink()  # killed after the volume was written, before the fit's checkpoint
-    _fit(tmp_path, plate, "diffusion")
     again = read_checkpoint(out)
     assert again["history"]["volume"]["reused"]
     for k, t in first["model"].items():
@@ -113,8 +122,11 @@ def test_a_restarted_fit_reuses_the_volume_and_repeats_the_result(tmp_path, plat
     toml.write_text(CONFIG.format(prior="diffusion", steps=4).replace("homogeneous_steps = 30",
                                                                       "homogeneous_steps = 31"))
     out.unlink()
+    capsys.readouterr()
     assert main(["fit", "--data", str(plate), "--out", str(out), "--config", str(toml),
                  "--quiet", "--no-report"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds a volume of another config" in err[0], err
 
 
 def test_bad_prior_settings_are_one_line_errors(tmp_path, plate, capsys):
