@@ -95,7 +95,7 @@ class TestSimulateHalfspace:
         assert abs(zscore(per_incident, 0.2600, se, 0.5e-4)) < Z_MAX
 
     def test_energy_balance(self):
-        r = mc.simulate_halfspace(0.2, 1.8, 0.5, 1.4, 30_000, seed=14)
+        r = mc.simulate_halfspace(0.2, 1.8, 0.5, 1.4, 30_000, seed=14, dtype=torch.float64)
         assert r.energy_balance == pytest.approx(1.0, abs=1e-12)
         # roulette's net weight is zero in expectation
         assert abs(zscore(r.roulette, 0.0, r.roulette_stderr)) < Z_MAX
@@ -139,13 +139,14 @@ class TestSimulateHalfspace:
         assert a.R_total != c.R_total
 
     def test_pool_and_dtype_agree(self):
-        # a small pool (many launches per slot, compaction) and float32 state give the same
-        # physics: compare two independent runs by their combined standard error
+        # a small pool (many launches per slot, compaction) and float64 state give the same
+        # physics as the float32 default: compare two independent runs by their combined
+        # standard error
         a = mc.simulate_halfspace(0.1, 0.9, 0.0, 1.3, 30_000, seed=5)
         b = mc.simulate_halfspace(0.1, 0.9, 0.0, 1.3, 30_000, seed=6, pool_size=512,
-                                  dtype=torch.float32)
+                                  dtype=torch.float64)
         assert abs(zscore(a.R_total, b.R_total, a.R_total_stderr, b.R_total_stderr)) < Z_MAX
-        assert b.energy_balance == pytest.approx(1.0, abs=1e-6)
+        assert b.energy_balance == pytest.approx(1.0, abs=1e-12)
 
     def test_errors(self):
         with pytest.raises(TorchSSSValueError, match=r"simulate_halfspace\(\): sigma_a must be "
@@ -228,33 +229,54 @@ def test_cuda_h_function():
 
 @pytest.mark.slow
 def test_compiled_kernel_h_function():
-    # the torch.compile path (used from 1e6 photons on) runs the same physics
+    # the torch.compile path runs the same physics (float32 state by default)
     r = mc.simulate_halfspace(0.1, 0.9, 0.0, 1.0, 200_000, seed=8, compile=True)
     assert abs(zscore(r.R_total, exact_reflectance(0.9, 1.0), r.R_total_stderr)) < Z_MAX
     assert r.energy_balance == pytest.approx(1.0, abs=1e-12)
-    # the compiled run leaves its mark in the cache: "auto" then compiles from 1e6 photons
-    key = (False, False, True, "torch.float64", "cpu")
-    assert mc.compile_marker(key).is_file() and mc.auto_compile(1_000_000, key)
+    # the compiled run leaves its mark in the cache: "auto" then counts a warm compile
+    key = (False, False, True, "torch.float32", "cpu")
+    assert mc.compile_marker(key).is_file()
     s = mc.simulate_slab(1.0, 9.0, 0.75, 1.0, 0.2, 100_000, seed=9, compile=True)
     assert abs(zscore(s.T_total, 0.66096, s.T_total_stderr, 0.5e-5)) < Z_MAX
 
 
-def test_auto_compile_only_where_it_pays(tmp_path, monkeypatch):
-    """A first compile into a fresh cache costs ~140 s: "auto" compiles from 5e6 photons, or from
-    1e6 once this kernel is in the current cache; never below 1e6."""
+def test_auto_compile_from_expected_cost(tmp_path, monkeypatch):
+    """"auto" compiles when the compile time plus the compiled run is expected to cost less
+    than the eager run: E (1 - r_e / r_c) > COMPILE_SECONDS * r_e, in interactions E."""
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
-    key = (False, True, False, "torch.float32", "cpu")
-    assert not mc.auto_compile(2_000_000, key)
-    assert mc.auto_compile(mc.AUTO_COMPILE_COLD_PHOTONS, key)
+    key = (False, False, False, "torch.float32", "cpu")
+    r_e, r_c = mc.EAGER_EVENTS_PER_S[key[3]], mc.COMPILED_EVENTS_PER_S[key[3]]
+
+    def break_even(state):  # interactions where the two costs are equal
+        return mc.COMPILE_SECONDS[state] * r_e / (1.0 - r_e / r_c)
+
+    per_photon = mc.expected_events(1, 0.99, 0.0)
+    for state in ("cold", "warm"):
+        if state == "warm":
+            assert not mc.compile_marker(key).exists()
+            mc.compile_marker(key).parent.mkdir(parents=True)
+            mc.compile_marker(key).touch()
+        n = break_even(state) / per_photon
+        assert mc.auto_compile(int(n * 1.01) + 1, key, albedo=0.99, g=0.0)
+        assert not mc.auto_compile(int(n * 0.99), key, albedo=0.99, g=0.0)
     assert mc.compile_marker(key).parent.parent == tmp_path
-    mc.compile_marker(key).parent.mkdir(parents=True)
-    mc.compile_marker(key).touch()
-    assert mc.auto_compile(1_000_000, key) and not mc.auto_compile(999_999, key)
-    assert not mc.auto_compile(2_000_000, (False, True, False, "torch.float64", "cpu"))
+    # a user's first 1e6-photon run of MCML's case stays eager, cold or warm
+    assert not mc.auto_compile(1_000_000, key, albedo=0.99, g=0.0)
+    # off the CPU the rates were never measured: eager
+    assert not mc.auto_compile(10**12, key[:4] + ("cuda",), albedo=0.99, g=0.0)
+
+
+def test_expected_events_against_runs():
+    # the estimate behind "auto", against measured interaction counts (within 25 %)
+    for sa, ss, g, eta in ((0.01, 0.99, 0.0, 1.3), (0.01, 0.99, 0.9, 1.4), (0.1, 0.9, 0.0, 1.4)):
+        r = mc.simulate_halfspace(sa, ss, g, eta, 4_000, seed=2)
+        est = mc.expected_events(4_000, ss / (sa + ss), g)
+        assert est / r.n_events == pytest.approx(1.0, abs=0.25)
 
 
 def test_events_per_call_relaunch():
-    # several events per call with in-call relaunches (eager, small pool): same physics
+    # the fused kernel uncompiled (events_per_call given): several events per call with
+    # in-call relaunches, small pool: same physics
     r = mc.simulate_halfspace(0.1, 0.9, 0.0, 1.0, 40_000, seed=31, pool_size=512,
                               events_per_call=3)
     assert abs(zscore(r.R_total, exact_reflectance(0.9, 1.0), r.R_total_stderr)) < Z_MAX

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import math
 
 import numpy as np
@@ -79,6 +80,8 @@ def run(args) -> int:
         _positive("--thickness", args.thickness)
     if not 0 <= args.theta_deg < 90:
         raise CLIError(f"--theta-deg must lie in [0, 90); got {args.theta_deg}")
+    if args.workers < 1:
+        raise CLIError(f"--workers must be >= 1; got {args.workers}")
     if args.bins < 1:
         raise CLIError(f"--bins must be >= 1; got {args.bins}")
     mfp = 1.0 / (args.sigma_a + args.sigma_s * (1.0 - args.g))
@@ -94,7 +97,8 @@ def run(args) -> int:
     compile_ = {"auto": "auto", "on": True, "off": False}[args.compile]
     kw = dict(r_edges=r_edges, theta=math.radians(args.theta_deg), xy_edges=xy, seed=args.seed,
               n_batches=args.batches, device=args.device, progress=not args.quiet,
-              dtype=torch.float32 if args.float32 else torch.float64, compile=compile_)
+              dtype=torch.float64 if args.dtype == "float64" else torch.float32,
+              compile=compile_, workers=args.workers)
     if args.photons < args.batches:
         raise CLIError(f"--photons must be >= --batches ({args.batches}); got {args.photons}")
     if args.thickness is None:
@@ -157,12 +161,20 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batches", type=int, default=32, help="independent batches for stderr (32)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
-    p.add_argument("--float32", action="store_true", help="float32 photon state (tallies stay "
-                   "float64); about 2x faster")
+    prec = p.add_mutually_exclusive_group()
+    prec.add_argument("--dtype", choices=("float32", "float64"), default="float32",
+                      help="photon state precision (float32; the tallies are float64 always, and "
+                           "the energy balance closes to float64 rounding either way)")
+    prec.add_argument("--float64", dest="dtype", action="store_const", const="float64",
+                      help="float64 photon state (same as --dtype float64)")
+    prec.add_argument("--float32", dest="dtype", action="store_const", const="float32",
+                      help=argparse.SUPPRESS)  # the default since issue 13
     p.add_argument("--compile", choices=("auto", "on", "off"), default="auto",
-                   help="torch.compile the transport kernel (auto: from 5e6 photons, or from "
-                        "1e6 when this kernel is already in torch.compile's cache: a first "
-                        "compile costs ~2 minutes on a CPU)")
+                   help="torch.compile the transport kernel (auto: only where the expected cost "
+                        "says it pays: a first compile took 3 minutes on a loaded 2-core CPU, 1 "
+                        "minute from torch.compile's cache; off: the eager stepper, no compile)")
+    p.add_argument("--workers", type=int, default=1, help="eager stepper: slot groups run in "
+                   "that many threads (1; more may help an idle multi-core machine)")
     p.add_argument("--out", required=True, help="output profile .npz")
     p.add_argument("--plot", default=None, help="also draw R(r) with dipole models to this PNG")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -18,17 +18,28 @@ Photon transport as in MCML (Wang, Jacques and Zheng 1995), vectorized over phot
 The exponential free path is memoryless, so a photon reflected at a boundary draws a fresh free
 path instead of carrying MCML's remaining step; both give the same distribution of paths.
 
-Implementation: a fixed pool of photon slots (``pool_size``) runs in lockstep, ``events_per_call``
-events per slot per kernel call. A slot whose photon died (escaped or lost the roulette) launches
-its next photon at the next event step, until its quota is used, so the pool stays full without
-compaction; when fewer than half the slots still have work, the pool is compacted. Memory is
-bounded by the pool (about 100 bytes per slot) whatever the photon count. Eager runs draw their
-uniforms in bulk (four per slot per event) with ``torch.rand`` from a seeded ``torch.Generator`` on
-the device of the run; compiled runs draw two int32 keys per call from that generator and hash
-(slot, draw) counters into 24-bit uniforms inside the fused kernel. Either way a run is
-reproducible on one device. Slots are assigned round-robin to ``n_batches``
-independent batches; every tally is accumulated per batch in float64 and its standard error is
-the spread of the batch means.
+Implementation: a fixed pool of photon slots (``pool_size``) runs in lockstep; a slot whose
+photon died (escaped or lost the roulette) launches its next photon at the next event, until its
+quota is used, so the pool stays full without compaction; when fewer than half the slots still
+have work, the pool is compacted. Memory is bounded by the pool (about 100 bytes per slot)
+whatever the photon count. Two kernels run the same physics:
+
+- the eager stepper (the default; no compile): one event for every slot per step, in a few
+  in-place tensor operations over the pool (hop, drop, isotropic or HG spin), with the boundary
+  hits, escapes, roulette and relaunches done on index subsets; uniforms drawn in bulk with
+  ``torch.rand`` (three per slot per event, one per hit and per roulette) from a seeded
+  ``torch.Generator`` on the run's device;
+- the fused kernel (``compile=True``, or ``"auto"`` where it pays): ``events_per_call`` events
+  per slot unrolled into one function of tensors that ``torch.compile`` fuses into one loop;
+  it draws two int32 keys per call from the generator and hashes (slot, draw) counters into
+  24-bit uniforms inside the loop.
+
+Either way a run is reproducible on one device (the two kernels' streams differ, so they agree
+statistically, not bit for bit). The photon state is float32 by default; every tally is float64,
+and every deposit or roulette gain is tallied as the exact float64 difference of the weights
+before and after, so the energy balance closes to float64 rounding in either precision. Slots
+are assigned round-robin to ``n_batches`` independent batches; every tally is accumulated per
+batch and its standard error is the spread of the batch means.
 
 References:
     L. Wang, S. L. Jacques, L. Zheng, "MCML - Monte Carlo modeling of light transport in
@@ -59,8 +70,10 @@ __all__ = [
     "default_r_edges",
     "auto_compile",
     "compile_marker",
-    "AUTO_COMPILE_MIN_PHOTONS",
-    "AUTO_COMPILE_COLD_PHOTONS",
+    "expected_events",
+    "EAGER_EVENTS_PER_S",
+    "COMPILED_EVENTS_PER_S",
+    "COMPILE_SECONDS",
 ]
 
 _DEFAULT_POOL = 1 << 16
@@ -306,11 +319,13 @@ def _make_kernel(slab: bool, use_hg: bool, matched: bool, k: int, hashed: bool =
             reo.append(torch.where(esc, order, 0))
             retop.append(esc & up)
             w = torch.where(esc, zero, w)
-            # drop: the interaction deposits w (1 - albedo) and keeps w albedo
+            # drop: the interaction deposits w (1 - albedo) and keeps w albedo; the deposit is
+            # tallied as w - w_new in float64, exact for float32 state too (energy balance)
             inter = ~hit & alive
             wi = torch.where(inter, w, zero)
-            absw = absw + wi.to(absw.dtype) * one_m_alb
-            w = w - wi * one_m_alb.to(w.dtype)
+            w_new = w - wi * one_m_alb.to(w.dtype)
+            absw = absw + (w.to(absw.dtype) - w_new.to(absw.dtype))
+            w = w_new
             order = order + inter.to(order.dtype)
             n_int = n_int + inter.sum()
             # spin: Henyey-Greenstein polar cosine, uniform azimuth (MCML eqs. 3.28, 3.30)
@@ -343,10 +358,9 @@ def _make_kernel(slab: bool, use_hg: bool, matched: bool, k: int, hashed: bool =
             small = inter & (w < w_th) & (w > 0)
             win = small & (u_d < chance)
             lose = small & ~win
-            gain = torch.where(win, w * (1.0 / chance - 1.0), torch.where(lose, -w, zero))
-            roul = roul + gain.to(roul.dtype)
-            w = w + gain
-            w = torch.where(lose, zero, w)
+            w_r = torch.where(win, w / chance.to(w.dtype), torch.where(lose, zero, w))
+            roul = roul + (w_r.to(roul.dtype) - w.to(roul.dtype))  # the net gain, exact
+            w = w_r
         # per step and slot, the record of an escape at that step (ew > 0 marks one)
         ex, ey, ew = torch.stack(rex), torch.stack(rey), torch.stack(rew)
         eo, etop = torch.stack(reo), torch.stack(retop)
@@ -366,14 +380,33 @@ def _fresnel_inside(cos_i, eta):
 
 
 _KERNELS: dict = {}
+_EAGER_FLUSH = 32  # eager steps between bulk tallies of the escapes
 
 
-# ``compile="auto"``: compile only where it pays. Measured on this project's 2-core CPU machine
-# (MCML's case, `torchsss mc`): eager 25,000 photons/s (float32) / 16,000 (float64); compiled
-# 54,000-80,000, but the first compile of a kernel into a fresh inductor cache costs ~140 s
-# (from a warm cache: seconds). Cold, compiling pays from about 5e6 photons; warm, from 1e6.
-AUTO_COMPILE_MIN_PHOTONS = 1_000_000
-AUTO_COMPILE_COLD_PHOTONS = 5_000_000
+# ``compile="auto"``: compile only where the expected cost says it pays. Rates in interactions
+# per second and compile times [s] on this project's 2-core CPU machine (torch 2.13, MCML's case,
+# scripts/bench_mc.py; docs/montecarlo.md has the figures): the eager stepper on one intra-op
+# thread (1.27e7 float32, 9.7e6 float64, load 2); the compiled kernel (8 events a call) as it
+# ran on a quiet machine (2.3e7, 9.9e6; under load 2-4 it fell to 6e5); the first call of the
+# compiled kernel into an empty inductor cache ("cold", 195 s) or one that holds it ("warm",
+# 65 s), both measured under load 2-4.
+EAGER_EVENTS_PER_S = {"torch.float32": 1.2e7, "torch.float64": 1.0e7}
+COMPILED_EVENTS_PER_S = {"torch.float32": 2.3e7, "torch.float64": 1.0e7}
+COMPILE_SECONDS = {"cold": 195.0, "warm": 65.0}
+
+
+def expected_events(photons: int, albedo: float, g: float,
+                    roulette_threshold: float = 1e-4) -> float:
+    """Rough number of interactions of a half-space run (a slab's are fewer), for
+    ``compile="auto"``: a photon walks until it escapes or the roulette ends it after
+    ``n_r = ln(w_th) / ln(albedo)`` interactions; the chance that a walk from the surface has
+    not escaped after ``n`` interactions falls as ``c / sqrt(n (1 - g))``, so a photon takes
+    about ``1 + 2 c sqrt(n_r / (1 - g))`` interactions, ``2 c = 4.7`` fitted to MCML's case
+    (141 measured, 143 here; albedo 0.99, g 0.9: 416 measured, 451 here)."""
+    if albedo <= 0.0:
+        return float(photons)
+    n_r = math.log(roulette_threshold) / math.log(albedo) if albedo < 1.0 else 1e6
+    return photons * (1.0 + 4.7 * math.sqrt(min(n_r, 1e6) / (1.0 - g)))
 
 
 def _inductor_cache_dir() -> Path:
@@ -394,14 +427,20 @@ def compile_marker(key: tuple) -> Path:
     return _inductor_cache_dir() / "torchsss" / f"mc-kernel-{tag}"
 
 
-def auto_compile(photons: int, key: tuple) -> bool:
-    """``compile="auto"``: no below ``AUTO_COMPILE_MIN_PHOTONS``; yes from
-    ``AUTO_COMPILE_COLD_PHOTONS``; in between only when this configuration was compiled into
-    the current cache before (:func:`compile_marker`), so a user's first run is not a
-    two-minute compile."""
-    if photons < AUTO_COMPILE_MIN_PHOTONS:
+def auto_compile(photons: int, key: tuple, *, albedo: float = 0.99, g: float = 0.0,
+                 roulette_threshold: float = 1e-4) -> bool:
+    """``compile="auto"``: compile when the expected cost is lower, i.e. when
+    ``COMPILE_SECONDS[cold or warm] + E / COMPILED_EVENTS_PER_S < E / EAGER_EVENTS_PER_S`` for
+    ``E`` = :func:`expected_events`; "warm" when this configuration ``key`` (slab, HG, matched,
+    dtype, device type) was compiled into the current inductor cache before
+    (:func:`compile_marker`). Off a CPU the rates were never measured: no."""
+    if key[4] != "cpu":
         return False
-    return photons >= AUTO_COMPILE_COLD_PHOTONS or compile_marker(key).exists()
+    events = expected_events(photons, albedo, g, roulette_threshold)
+    state = "warm" if compile_marker(key).exists() else "cold"
+    eager = events / EAGER_EVENTS_PER_S[key[3]]
+    compiled = COMPILE_SECONDS[state] + events / COMPILED_EVENTS_PER_S[key[3]]
+    return compiled < eager
 
 
 def _mark_compiled(key: tuple) -> None:
@@ -427,9 +466,368 @@ def _get_kernel(slab: bool, use_hg: bool, matched: bool, k: int, compiled: bool)
 # The transport loop
 
 
+class _Tally:
+    """The float64 per-batch tallies: radial bins (+1 overflow), the optional (x, y) grid (with
+    a border of overflow cells) and the scalars 0 R, 1 R_single, 2 T, 3 T_unscattered,
+    4 absorbed, 5 roulette (indexed by the names below)."""
+
+    R, R1, T, T0, ABS, ROUL = range(6)
+
+    def __init__(self, B: int, r_edges, x_edges, y_edges, device):
+        f64 = torch.float64
+        self.B, self.nr = B, len(r_edges) - 1
+        self.r_edges = torch.as_tensor(r_edges, dtype=f64, device=device)
+        self.r = torch.zeros(B * (self.nr + 1), dtype=f64, device=device)
+        self.r1 = torch.zeros(B * (self.nr + 1), dtype=f64, device=device)
+        self.grid = x_edges is not None
+        if self.grid:
+            self.nx, self.ny = len(x_edges) - 1, len(y_edges) - 1
+            self.x_edges = torch.as_tensor(x_edges, dtype=f64, device=device)
+            self.y_edges = torch.as_tensor(y_edges, dtype=f64, device=device)
+            self.xy = torch.zeros(B * (self.nx + 2) * (self.ny + 2), dtype=f64, device=device)
+        self.s = torch.zeros(B, 6, dtype=f64, device=device)
+
+    def merge(self, other: _Tally) -> None:
+        """Add another run's tallies (same edges) to these."""
+        for name in ("r", "r1", "s") + (("xy",) if self.grid else ()):
+            getattr(self, name).add_(getattr(other, name))
+
+    def add(self, col: int, b: torch.Tensor, v: torch.Tensor) -> None:
+        """Weight ``v`` (per slot or per photon) into scalar ``col`` of batches ``b``."""
+        self.s[:, col].index_add_(0, b, v.to(torch.float64))
+
+    def escapes(self, x, y, w, order, top, b) -> None:
+        """Escapes at ``(x, y)`` [mm] with weight ``w`` after ``order`` interactions, through the
+        top (``top``) or the bottom, from batches ``b`` (all 1-D, one entry per escape)."""
+        f64, nr = torch.float64, self.nr
+        we = w.to(f64)
+        single = order == 1
+        # scalar escapes: R or T for all; R_single (top, once scattered) and T_unscattered
+        # (bottom, never scattered) for some
+        self.s.view(-1).index_add_(0, b * 6 + torch.where(top, self.R, self.T), we)
+        sub = (top & single) | (~top & (order == 0))
+        self.s.view(-1).index_add_(0, b[sub] * 6 + torch.where(top[sub], self.R1, self.T0),
+                                   we[sub])
+        xt, yt, wt, bt = x[top].to(f64), y[top].to(f64), we[top], b[top]
+        rt = torch.sqrt(xt * xt + yt * yt)
+        ib = torch.bucketize(rt, self.r_edges, right=True) - 1
+        ib = torch.where((ib < 0) | (ib >= nr), nr, ib)
+        self.r.index_add_(0, bt * (nr + 1) + ib, wt)
+        st = single[top]
+        self.r1.index_add_(0, bt[st] * (nr + 1) + ib[st], wt[st])
+        if self.grid:
+            ix = torch.bucketize(xt, self.x_edges, right=True).clamp_(0, self.nx + 1)
+            iy = torch.bucketize(yt, self.y_edges, right=True).clamp_(0, self.ny + 1)
+            self.xy.index_add_(0, (bt * (self.nx + 2) + ix) * (self.ny + 2) + iy, wt)
+
+
+@dataclass
+class _Medium:
+    """The run's constants as Python numbers (the eager stepper's scalars)."""
+
+    inv_mu_t: float  # 1 / sigma_t [mm]
+    albedo: float
+    g: float
+    eta: float
+    d: float  # slab thickness [mm], inf for the half-space
+    ux0: float  # launch direction (refracted), in the x z plane
+    uz0: float
+    w_th: float  # roulette threshold and survival chance
+    chance: float
+    slab: bool
+    use_hg: bool
+    matched: bool
+
+
+def _spin_hg(ux, uy, uz, u_c, u_p, g: float) -> None:
+    """Henyey-Greenstein deflection of the directions ``(ux, uy, uz)``, in place (MCML eqs.
+    3.28-3.30 for the polar cosine, uniform azimuth ``phi = 2 pi u_p``; the rotation of MCML eq.
+    3.24, and ``(sin t cos phi, sin t sin phi, sign(uz) cos t)`` for a direction within 1e-6 of
+    the z axis), renormalized against rounding drift."""
+    # cos t = (1 + g^2 - ((1 - g^2) / (1 - g + 2 g u))^2) / (2 g)
+    tmp = u_c.mul_(2.0 * g).add_(1.0 - g).reciprocal_().mul_(1.0 - g * g)
+    ct = tmp.mul_(tmp).neg_().add_(1.0 + g * g).mul_(0.5 / g).clamp_(-1.0, 1.0)
+    st = (ct * ct).neg_().add_(1.0).clamp_(min=0.0).sqrt_()
+    phi = u_p.mul_(2.0 * math.pi)
+    stcp = torch.cos(phi).mul_(st)  # sin t cos phi
+    stsp = phi.sin_().mul_(st)  # sin t sin phi
+    den2 = (uz * uz).neg_().add_(1.0)  # 1 - uz^2 = ux^2 + uy^2
+    inv_den = den2.clamp(min=1e-12).rsqrt_()
+    a = stcp * inv_den
+    b = stsp * inv_den
+    c = torch.addcmul(ct, a, uz)  # a uz + cos t
+    nux = torch.addcmul(ux * c, b, uy, value=-1.0)
+    nuy = torch.addcmul(uy * c, b, ux)
+    nuz = torch.addcmul(uz * ct, a, den2, value=-1.0)  # uz cos t - sin t cos phi sqrt(den2)
+    iv = (den2 < 1e-12).nonzero().squeeze(1)
+    if iv.numel():
+        nux[iv] = stcp[iv]
+        nuy[iv] = stsp[iv]
+        nuz[iv] = torch.where(uz[iv] < 0, -ct[iv], ct[iv])
+    nrm = (nux * nux).addcmul_(nuy, nuy).addcmul_(nuz, nuz).rsqrt_()
+    torch.mul(nux, nrm, out=ux)
+    torch.mul(nuy, nrm, out=uy)
+    torch.mul(nuz, nrm, out=uz)
+
+
+def _transport_eager(tally: _Tally, left: torch.Tensor, batch: torch.Tensor, md: _Medium,
+                     dtype, gen, photons: int, bar, max_iterations, fn) -> int:
+    """Run every photon of the slots' quotas ``left`` to its end, one event per slot per step,
+    tallying into ``tally``; returns the number of interactions.
+
+    The eager form of :func:`_make_kernel`'s physics, written for few tensor operations per
+    step (on a CPU a ``torch.where`` over all slots costs ~10 multiplies, and every small
+    operation ~5 us): every slot hops, drops and spins in place; the few slots whose hop
+    crossed a boundary (the hits), the roulette and the relaunches are gathered and written back
+    as index subsets, and escapes are tallied in bulk every ``_EAGER_FLUSH`` steps. A dead slot
+    has ``w = 0`` and ``z = NaN`` (NaN marks it), so it never hits a boundary and deposits
+    nothing."""
+    f64, dev = torch.float64, left.device
+    nan = math.nan
+    n = left.numel()
+    # photon state, one row each: x, y, z [mm], ux, uy, uz, w; every slot launches its first
+    # photon now (each quota is >= 1)
+    launch = torch.tensor([[0.0], [0.0], [0.0], [md.ux0], [0.0], [md.uz0], [1.0]], dtype=dtype,
+                          device=dev)
+    P = launch.expand(7, n).clone()
+    order = torch.zeros(n, dtype=torch.int32, device=dev)  # interactions so far
+    left = left - 1
+    absw = torch.zeros(n, dtype=f64, device=dev)  # weight deposited, per slot
+    esc_rec: list = []  # escapes and roulette gains not tallied yet
+    roul_rec: list = []
+
+    def flush():
+        if esc_rec:
+            e, o, top, b = (torch.cat(t, dim=-1) for t in zip(*esc_rec, strict=True))
+            tally.escapes(e[0], e[1], e[6], o, top, b)
+            esc_rec.clear()
+        if roul_rec:
+            b, v = (torch.cat(t) for t in zip(*roul_rec, strict=True))
+            tally.add(tally.ROUL, b, v)
+            roul_rec.clear()
+
+    n_alive, n_events, steps, done_reported = n, 0, 0, 0
+    while n_alive:
+        alive0 = n_alive
+        x, y, z, ux, uy, uz, w = P.unbind(0)
+        U = torch.rand((3, P.shape[1]), generator=gen, dtype=dtype, device=dev)
+        u_s, u_c, u_p = U.unbind(0)
+        # hop: free path s = -ln(1 - xi) / sigma_t [mm]; a hop past z = 0 (or z = d) is a hit
+        s = torch.log1p(u_s.neg_()).mul_(-md.inv_mu_t)
+        zn = torch.addcmul(z, uz, s)
+        hit = zn < 0.0
+        if md.slab:
+            hit |= zn > md.d
+        ih = hit.nonzero().squeeze(1)
+        nh = ih.numel()
+        if nh:  # the hits' state before the step: they stop on the boundary instead
+            Ph, oh, ah = P.index_select(1, ih), order[ih], absw[ih]
+        x.addcmul_(ux, s)
+        y.addcmul_(uy, s)
+        z.copy_(zn)
+        # drop: the interaction deposits w (1 - albedo) and keeps w albedo; the deposit is
+        # tallied as w - w_new in float64 (exact for float32 state too)
+        absw.add_(w)
+        w.mul_(md.albedo)
+        absw.sub_(w)
+        order.add_(1)
+        # spin: Henyey-Greenstein, or isotropic (the new direction does not depend on the old:
+        # cos t = 2 u - 1, phi = 2 pi u')
+        if md.use_hg:
+            _spin_hg(ux, uy, uz, u_c, u_p, md.g)
+        else:
+            torch.mul(u_c, 2.0, out=uz).sub_(1.0)
+            st = (uz * uz).neg_().add_(1.0).clamp_(min=0.0).sqrt_()
+            phi = u_p.mul_(2.0 * math.pi)
+            torch.cos(phi, out=ux).mul_(st)
+            torch.sin(phi, out=uy).mul_(st)
+        # roulette: an interacting photon below w_th survives with probability m (w / m) or dies
+        if md.albedo > 0.0:  # 0 < w < w_th (a dead slot has w = 0)
+            ir = (w - 0.5 * md.w_th).abs_().lt_(0.5 * md.w_th).nonzero().squeeze(1)
+        else:  # sigma_s = 0: every interaction leaves w = 0
+            ir = (w < md.w_th).nonzero().squeeze(1)
+            zr = z[ir]
+            ir = ir[zr == zr]  # alive (z is not NaN)
+        lost = ir[:0]
+        if ir.numel():
+            ir = ir[~hit[ir]]  # interacting
+            if ir.numel():
+                wr = w[ir]
+                win = torch.rand(ir.numel(), generator=gen, dtype=dtype, device=dev) < md.chance
+                w_r = torch.where(win, wr / md.chance, torch.zeros_like(wr))
+                roul_rec.append((batch[ir], w_r.to(f64) - wr.to(f64)))  # the net gain, exact
+                w[ir] = w_r
+                lost = ir[~win]
+                z[lost] = nan
+        # boundary: a hit stops on it (no interaction); the exact Fresnel reflectance from
+        # inside decides between internal reflection and escape
+        ie = ih[:0]
+        if nh:
+            xh, yh, zh, uxh, uyh, uzh, wh = Ph.unbind(0)
+            up = uzh < 0
+            if md.slab:
+                db = torch.where(up, -zh, md.d - zh).div_(uzh)
+                zh.copy_(torch.where(up, 0.0, md.d))
+            else:
+                db = zh.neg().div_(uzh)
+                zh.zero_()
+            xh.addcmul_(uxh, db)
+            yh.addcmul_(uyh, db)
+            if md.matched:
+                esc = torch.ones_like(up)
+            else:
+                esc = (torch.rand(nh, generator=gen, dtype=dtype, device=dev)
+                       >= _fresnel_inside(uzh.abs(), md.eta))
+            e = esc.nonzero().squeeze(1)
+            if e.numel():
+                ie = ih[e]
+                esc_rec.append((Ph.index_select(1, e), oh[e], up[e], batch[ie]))
+            uzh.copy_(torch.where(esc, uzh, -uzh))  # reflected: uz -> -uz
+            wh.masked_fill_(esc, 0.0)  # escaped: dead
+            zh.masked_fill_(esc, nan)
+            P.index_copy_(1, ih, Ph)
+            order[ih], absw[ih] = oh, ah
+        # relaunch: a slot whose photon died starts its next one (quota left) at the origin
+        dead = torch.cat((ie, lost)) if lost.numel() else ie
+        if dead.numel():
+            nl = dead[left[dead] > 0]
+            if nl.numel():
+                left[nl] -= 1
+                P[:, nl] = launch
+                order[nl] = 0
+            n_alive -= dead.numel() - nl.numel()
+        n_events += alive0 - nh
+        steps += 1
+        if steps % _EAGER_FLUSH == 0:
+            flush()
+            if bar is not None:
+                done = photons - int(left.sum()) - n_alive
+                bar.update(done - done_reported)
+                done_reported = done
+        if max_iterations is not None and steps >= max_iterations and n_alive:
+            raise RuntimeError(f"{fn}(): no convergence after {steps} iterations")
+        if n_alive < P.shape[1] // 2 and P.shape[1] > 1024:
+            # compaction: drop the slots with nothing left to do (dead: z is NaN)
+            tally.add(tally.ABS, batch, absw)
+            keep = (P[2] == P[2]).nonzero().squeeze(1)
+            P, order, left, batch = P.index_select(1, keep), order[keep], left[keep], batch[keep]
+            absw = torch.zeros(keep.numel(), dtype=f64, device=dev)
+    flush()
+    tally.add(tally.ABS, batch, absw)
+    if bar is not None:
+        bar.update(photons - done_reported)
+    return n_events
+
+
+def _run_eager(tally: _Tally, left, batch, md: _Medium, dtype, gen, seed: int,
+               workers: int | None, run: tuple, new_tally) -> int:
+    """The eager transport on ``workers`` independent slot groups (default 1), each in its own
+    Python thread with its own generator (seeded from ``seed`` and the group) and tallies,
+    merged at the end: reproducible whatever the scheduling. On a CPU every torch operation
+    runs on one intra-op thread meanwhile (restored after): on the shared 2-core machine two
+    intra-op threads made the stepper 7 to 30x slower (each small operation's OpenMP barrier
+    waits for a descheduled thread), and two groups took 45 % more CPU time than one for no
+    gain in wall time under that load (an idle multi-core machine may gain)."""
+    dev = left.device
+    workers = max(1, min(int(workers or 1), left.numel() // 2))
+    prev = torch.get_num_threads()
+    if dev.type == "cpu":
+        torch.set_num_threads(1)
+    try:
+        if workers == 1:
+            return _transport_eager(tally, left, batch, md, dtype, gen, *run)
+        from concurrent.futures import ThreadPoolExecutor
+
+        photons, bar, max_iterations, fn = run
+        parts = torch.arange(left.numel(), device=dev).tensor_split(workers)
+        jobs = []
+        for i, idx in enumerate(parts):
+            g = torch.Generator(device=dev)
+            g.manual_seed(int(seed) * 7919 + 104729 * (i + 1))
+            jobs.append((new_tally(), left[idx], batch[idx], g, int(left[idx].sum())))
+        with ThreadPoolExecutor(workers) as ex:
+            futs = [ex.submit(_transport_eager, t, lf, b, md, dtype, g, p, bar, max_iterations,
+                              fn) for t, lf, b, g, p in jobs]
+            n_events = sum(f.result() for f in futs)
+        for t, *_ in jobs:
+            tally.merge(t)
+        return n_events
+    finally:
+        torch.set_num_threads(prev)
+
+
+def _transport_fused(tally: _Tally, left: torch.Tensor, batch: torch.Tensor, md: _Medium,
+                     dtype, gen, photons: int, bar, max_iterations, fn, kernel, k: int,
+                     hashed: bool) -> int:
+    """Run the slots through ``kernel`` (:func:`_make_kernel`, compiled or not), ``k`` events
+    per slot per call; returns the number of interactions."""
+    f64, dev = torch.float64, left.device
+    n_slots = left.numel()
+    prm = torch.tensor([md.inv_mu_t, md.albedo, 1.0 - md.albedo, md.g, md.g * md.g, md.eta,
+                        md.d, md.ux0, md.uz0, md.w_th, md.chance], dtype=f64, device=dev)
+    # photon state (slots); w == 0 marks an empty slot
+    z0 = torch.zeros(n_slots, dtype=dtype, device=dev)
+    x, y, z = z0.clone(), z0.clone(), z0.clone()
+    ux, uy, uz = z0.clone(), z0.clone(), z0.clone()
+    w = z0.clone()
+    order = torch.zeros(n_slots, dtype=torch.int32, device=dev)
+    absw = torch.zeros(n_slots, dtype=f64, device=dev)  # weight deposited, per slot
+    roul = torch.zeros(n_slots, dtype=f64, device=dev)  # roulette net gain, per slot
+    n_events = torch.zeros((), dtype=torch.int64, device=dev)
+    done_reported = 0
+    check_every = max(1, 16 // k)
+    it = 0
+
+    def flush_slots():
+        # fold per-slot deposits into the per-batch tallies
+        tally.add(tally.ABS, batch, absw)
+        tally.add(tally.ROUL, batch, roul)
+        absw.zero_()
+        roul.zero_()
+
+    while True:
+        if hashed:
+            # two int32 keys per call; the kernel hashes them into its uniforms
+            U = torch.randint(-(1 << 31), (1 << 31) - 1, (2,), generator=gen, dtype=torch.int32,
+                              device=dev)
+        else:
+            U = torch.rand((k, 4, x.shape[0]), generator=gen, dtype=dtype, device=dev)
+        (x, y, z, ux, uy, uz, w, order, left, absw, roul, ex, ey, ew, eo, etop,
+         n_int) = kernel(x, y, z, ux, uy, uz, w, order, left, absw, roul, U, prm)
+        n_events += n_int
+        ew, ex, ey, eo, etop = (t.view(-1) for t in (ew, ex, ey, eo, etop))
+        idx = (ew > 0).nonzero().squeeze(1)
+        if idx.numel():
+            tally.escapes(ex[idx], ey[idx], ew[idx], eo[idx], etop[idx],
+                          batch[idx % x.shape[0]])
+        it += 1
+        if it % check_every == 0:
+            busy = (w > 0) | (left > 0)
+            n_busy = int(busy.sum())
+            if bar is not None:
+                done = photons - int(left.sum()) - int((w > 0).sum())
+                bar.update(done - done_reported)
+                done_reported = done
+            if n_busy == 0:
+                break
+            if n_busy < x.shape[0] // 2 and x.shape[0] > 1024:
+                # compaction: drop the slots with nothing left to do
+                flush_slots()
+                keep = busy.nonzero().squeeze(1)
+                x, y, z, ux, uy, uz, w = (t[keep] for t in (x, y, z, ux, uy, uz, w))
+                order, left, batch = order[keep], left[keep], batch[keep]
+                absw, roul = absw[keep], roul[keep]
+            if max_iterations is not None and it * k >= max_iterations:
+                raise RuntimeError(f"{fn}(): no convergence after {it * k} iterations")
+    flush_slots()
+    if bar is not None:
+        bar.update(photons - done_reported)
+    return int(n_events)
+
+
 def _simulate(fn, sigma_a, sigma_s, g, eta, thickness, photons, r_edges, theta, xy_edges, seed,
               n_batches, pool_size, device, dtype, roulette_threshold, roulette_chance,
-              progress, max_iterations, compile, events_per_call) -> MCResult:
+              progress, max_iterations, compile, events_per_call, workers) -> MCResult:
     sigma_a = _num(fn, "sigma_a", sigma_a, lo=0.0)
     sigma_s = _num(fn, "sigma_s", sigma_s, lo=0.0)
     if sigma_a + sigma_s <= 0:
@@ -456,6 +854,9 @@ def _simulate(fn, sigma_a, sigma_s, g, eta, thickness, photons, r_edges, theta, 
     roulette_threshold = _num(fn, "roulette_threshold", roulette_threshold, lo=0.0, hi=1.0,
                               lo_open=True)
     roulette_chance = _num(fn, "roulette_chance", roulette_chance, lo=0.0, hi=1.0, lo_open=True)
+    if workers is not None and (isinstance(workers, bool) or not isinstance(
+            workers, (int, np.integer)) or workers < 1):
+        raise TorchSSSValueError(f"{fn}(): workers must be an integer >= 1; got {workers!r}")
     if dtype not in (torch.float32, torch.float64):
         raise TorchSSSValueError(f"{fn}(): dtype must be torch.float32 or torch.float64; got "
                                  f"{dtype}")
@@ -493,44 +894,21 @@ def _simulate(fn, sigma_a, sigma_s, g, eta, thickness, photons, r_edges, theta, 
     sin_t = math.sin(theta) / eta
     ux0, uz0 = sin_t, math.sqrt(1.0 - sin_t * sin_t)
 
-    # tallies, float64, per batch: radial bins (+1 overflow), optional grid, scalars
-    nr = len(r_edges_np) - 1
-    r_edges_t = torch.as_tensor(r_edges_np, dtype=f64, device=device)
-    tal_r = torch.zeros(B * (nr + 1), dtype=f64, device=device)
-    tal_r1 = torch.zeros(B * (nr + 1), dtype=f64, device=device)
-    grid = xy_edges is not None
-    if grid:
-        nx, ny = len(x_edges_np) - 1, len(y_edges_np) - 1
-        x_edges_t = torch.as_tensor(x_edges_np, dtype=f64, device=device)
-        y_edges_t = torch.as_tensor(y_edges_np, dtype=f64, device=device)
-        tal_xy = torch.zeros(B * (nx + 2) * (ny + 2), dtype=f64, device=device)
-    # scalar tallies per batch: 0 R, 1 R_single, 2 T, 3 T_unscattered, 4 absorbed, 5 roulette
-    tal_s = torch.zeros(B, 6, dtype=f64, device=device)
-
-    # photon state (slots); w == 0 marks an empty slot
-    z0 = torch.zeros(n_slots, dtype=dtype, device=device)
-    x, y, z = z0.clone(), z0.clone(), z0.clone()
-    ux, uy, uz = z0.clone(), z0.clone(), z0.clone()
-    w = z0.clone()
-    order = torch.zeros(n_slots, dtype=torch.int32, device=device)
-    absw = torch.zeros(n_slots, dtype=f64, device=device)  # weight deposited, per slot
-    roul = torch.zeros(n_slots, dtype=f64, device=device)  # roulette net gain, per slot
-
+    # tallies, float64, per batch
+    tally_x = x_edges_np if xy_edges is not None else None
+    tally_y = y_edges_np if xy_edges is not None else None
+    tally = _Tally(B, r_edges_np, tally_x, tally_y, device)
     gen = torch.Generator(device=device)
     gen.manual_seed(int(seed))
-    matched = eta == 1.0
-    use_hg = abs(g) > 1e-6
-    d = thickness if slab else math.inf
-    prm = torch.tensor([1.0 / mu_t, albedo, 1.0 - albedo, g, g * g, eta, d, ux0, uz0,
-                        roulette_threshold, roulette_chance], dtype=f64, device=device)
-    cache_key = (slab, use_hg, matched, str(dtype), device.type)
+    md = _Medium(inv_mu_t=1.0 / mu_t, albedo=albedo, g=g, eta=eta,
+                 d=thickness if slab else math.inf, ux0=ux0, uz0=uz0,
+                 w_th=roulette_threshold, chance=roulette_chance, slab=slab,
+                 use_hg=abs(g) > 1e-6, matched=eta == 1.0)
+    cache_key = (slab, md.use_hg, md.matched, str(dtype), device.type)
     if compile == "auto":
-        compile = auto_compile(photons, cache_key)
-    if events_per_call is None:
-        events_per_call = 8 if compile else 1
-    k = int(events_per_call)
-    kernel = _get_kernel(slab, use_hg, matched, k, bool(compile))
-    n_events = torch.zeros((), dtype=torch.int64, device=device)
+        compile = auto_compile(photons, cache_key, albedo=albedo, g=g,
+                               roulette_threshold=roulette_threshold)
+    compile = bool(compile)
 
     bar = None
     if progress:
@@ -539,77 +917,15 @@ def _simulate(fn, sigma_a, sigma_s, g, eta, thickness, photons, r_edges, theta, 
         # leave=True: the bar's last line shows the finished total (leave=False erased it,
         # so the last frame a terminal had drawn, e.g. 59%, was what remained)
         bar = tqdm(total=photons, unit="photon", unit_scale=True, desc="mc", leave=True)
-    done_reported = 0
-    check_every = max(1, 16 // k)
-    it = 0
-
-    def flush_slots():
-        # fold per-slot deposits into the per-batch tallies
-        tal_s[:, 4].index_add_(0, batch, absw)
-        tal_s[:, 5].index_add_(0, batch, roul)
-        absw.zero_()
-        roul.zero_()
-
-    while True:
-        if compile:
-            # two int32 keys per call; the kernel hashes them into its uniforms
-            U = torch.randint(-(1 << 31), (1 << 31) - 1, (2,), generator=gen, dtype=torch.int32,
-                              device=device)
-        else:
-            U = torch.rand((k, 4, x.shape[0]), generator=gen, dtype=dtype, device=device)
-        (x, y, z, ux, uy, uz, w, order, left, absw, roul, ex, ey, ew, eo, etop,
-         n_int) = kernel(x, y, z, ux, uy, uz, w, order, left, absw, roul, U, prm)
-        n_events += n_int
-        ew, ex, ey, eo, etop = (t.view(-1) for t in (ew, ex, ey, eo, etop))
-        idx = (ew > 0).nonzero().squeeze(1)
-        if idx.numel():
-            we = ew[idx].to(f64)
-            be = batch[idx % x.shape[0]]
-            oe = eo[idx]
-            top = etop[idx]
-            single = oe == 1
-            # scalar escapes: 0 R and 2 T for all; 1 R_single and 3 T_unscattered for some
-            tal_s.view(-1).index_add_(0, be * 6 + torch.where(top, 0, 2), we)
-            sub = (top & single) | (~top & (oe == 0))
-            tal_s.view(-1).index_add_(0, be[sub] * 6 + torch.where(top[sub], 1, 3), we[sub])
-            xt = ex[idx][top].to(f64)
-            yt = ey[idx][top].to(f64)
-            wt = we[top]
-            bt = be[top]
-            rt = torch.sqrt(xt * xt + yt * yt)
-            ib = torch.bucketize(rt, r_edges_t, right=True) - 1
-            ib = torch.where((ib < 0) | (ib >= nr), nr, ib)
-            tal_r.index_add_(0, bt * (nr + 1) + ib, wt)
-            st = single[top]
-            tal_r1.index_add_(0, bt[st] * (nr + 1) + ib[st], wt[st])
-            if grid:
-                ix = torch.bucketize(xt, x_edges_t, right=True).clamp_(0, nx + 1)
-                iy = torch.bucketize(yt, y_edges_t, right=True).clamp_(0, ny + 1)
-                tal_xy.index_add_(0, (bt * (nx + 2) + ix) * (ny + 2) + iy, wt)
-
-        it += 1
-        if it % check_every == 0:
-            busy = (w > 0) | (left > 0)
-            n_busy = int(busy.sum())
-            if bar is not None:
-                done = photons - int(left.sum()) - int((w > 0).sum())
-                bar.update(done - done_reported)
-                done_reported = done
-            if n_busy == 0:
-                break
-            if n_busy < x.shape[0] // 2 and x.shape[0] > 1024:
-                # compaction: drop the slots with nothing left to do
-                flush_slots()
-                keep = busy.nonzero().squeeze(1)
-                x, y, z, ux, uy, uz, w = (t[keep] for t in (x, y, z, ux, uy, uz, w))
-                order, left, batch = order[keep], left[keep], batch[keep]
-                absw, roul = absw[keep], roul[keep]
-            if max_iterations is not None and it * k >= max_iterations:
-                raise RuntimeError(f"{fn}(): no convergence after {it * k} iterations")
-    flush_slots()
-    n_events = int(n_events)
+    run = (photons, bar, max_iterations, fn)
+    if compile or events_per_call is not None:
+        k = int(events_per_call) if events_per_call is not None else 8
+        kernel = _get_kernel(slab, md.use_hg, md.matched, k, compile)
+        n_events = _transport_fused(tally, left, batch, md, dtype, gen, *run, kernel, k, compile)
+    else:
+        n_events = _run_eager(tally, left, batch, md, dtype, gen, seed, workers, run,
+                              lambda: _Tally(B, r_edges_np, tally_x, tally_y, device))
     if bar is not None:
-        bar.update(photons - done_reported)
         bar.close()
 
     # normalize per batch, then mean and standard error over batches
@@ -627,16 +943,18 @@ def _simulate(fn, sigma_a, sigma_s, g, eta, thickness, photons, r_edges, theta, 
 
     if compile:
         _mark_compiled(cache_key)
+    nr = tally.nr
     area = math.pi * (r_edges_np[1:] ** 2 - r_edges_np[:-1] ** 2)
-    tr = tal_r.view(B, nr + 1)[:, :nr].cpu().numpy()
-    tr1 = tal_r1.view(B, nr + 1)[:, :nr].cpu().numpy()
+    tr = tally.r.view(B, nr + 1)[:, :nr].cpu().numpy()
+    tr1 = tally.r1.view(B, nr + 1)[:, :nr].cpu().numpy()
     Rd, Rd_se = stats(tr, area)
     Rd1, _ = stats(tr1, area)
-    ts = tal_s.cpu().numpy()
+    ts = tally.s.cpu().numpy()
     sc = [stats(ts[:, k]) for k in range(6)]
     ex = {}
-    if grid:
-        txy = tal_xy.view(B, nx + 2, ny + 2)[:, 1:-1, 1:-1].cpu().numpy()
+    if tally.grid:
+        nx, ny = tally.nx, tally.ny
+        txy = tally.xy.view(B, nx + 2, ny + 2)[:, 1:-1, 1:-1].cpu().numpy()
         cell = np.diff(x_edges_np)[:, None] * np.diff(y_edges_np)[None, :]
         E, E_se = stats(txy, cell)
         ex = {"x_edges": x_edges_np, "y_edges": y_edges_np, "exitance": E, "exitance_stderr": E_se}
@@ -657,10 +975,10 @@ def _simulate(fn, sigma_a, sigma_s, g, eta, thickness, photons, r_edges, theta, 
 def simulate_halfspace(sigma_a: float, sigma_s: float, g: float, eta: float, photons: int, *,
                        r_edges=None, theta: float = 0.0, xy_edges=None, seed: int = 0,
                        n_batches: int = 32, pool_size: int | None = None, device=None,
-                       dtype: torch.dtype = torch.float64, roulette_threshold: float = 1e-4,
+                       dtype: torch.dtype = torch.float32, roulette_threshold: float = 1e-4,
                        roulette_chance: float = 0.1, progress: bool = False,
                        max_iterations: int | None = None, compile: bool | str = "auto",
-                       events_per_call: int | None = None) -> MCResult:
+                       events_per_call: int | None = None, workers: int | None = None) -> MCResult:
     """Monte Carlo of a pencil beam entering the half-space ``z > 0`` (MCML physics).
 
     Args:
@@ -676,19 +994,26 @@ def simulate_halfspace(sigma_a: float, sigma_s: float, g: float, eta: float, pho
             y_edges)``); ``None`` for no grid.
         seed: seed of the ``torch.Generator`` (reproducible on one device).
         n_batches: independent batches behind the standard errors.
-        pool_size: photon slots run together (memory ~100 bytes each; default 65536).
+        pool_size: photon slots run together (memory ~100 bytes each; default 65536; a GPU
+            wants more).
         device: where to run (``"cpu"``, ``"cuda"``); tallies come back as numpy.
-        dtype: photon state precision (tallies are float64 always).
+        dtype: photon state precision: float32 (default) or float64; the tallies are float64
+            always, and every deposit is tallied as the exact float64 difference of the weights
+            before and after, so the energy balance closes to float64 rounding either way.
         roulette_threshold, roulette_chance: MCML's roulette (1e-4 and 0.1).
         progress: a tqdm progress bar on stderr.
         max_iterations: raise RuntimeError beyond this many events per slot (a guard).
-        compile: run the kernel through ``torch.compile`` (one fused loop per call; the first
-            call of a process compiles for 10-30 s on a CPU, ~140 s into a fresh cache);
-            ``"auto"`` (:func:`auto_compile`) compiles from 5e6 photons, or from 1e6
-            when the same kernel was compiled into the current inductor cache before.
-        events_per_call: events per slot per kernel call (default 8 compiled, 1 eager); the
-            compiled kernel unrolls them into one pass over the slots, which cuts the per-call
-            overhead that dominates the tail of a run.
+        compile: run the fused kernel through ``torch.compile`` (8 events per call in one loop;
+            its first call took 195 s into an empty inductor cache on this project's loaded
+            2-core machine, 65 s from a cache that holds it); ``False`` runs the eager stepper
+            (no compile); ``"auto"`` (:func:`auto_compile`) compiles only where the expected
+            cost (:func:`expected_events`, measured rates and compile times) says it pays.
+        events_per_call: events per slot per call of the fused kernel (default 8 when
+            compiled); given with ``compile=False``, the fused kernel runs uncompiled (a slow
+            check of the compiled kernel's physics) instead of the eager stepper.
+        workers: eager stepper only: independent slot groups run in that many Python threads
+            (default 1; on a CPU each torch operation runs on one intra-op thread meanwhile).
+            Results depend on ``workers`` (each group has its own generator).
 
     Returns:
         :class:`MCResult`.
@@ -696,20 +1021,20 @@ def simulate_halfspace(sigma_a: float, sigma_s: float, g: float, eta: float, pho
     return _simulate("simulate_halfspace", sigma_a, sigma_s, g, eta, None, photons, r_edges,
                      theta, xy_edges, seed, n_batches, pool_size, device, dtype,
                      roulette_threshold, roulette_chance, progress, max_iterations, compile,
-                     events_per_call)
+                     events_per_call, workers)
 
 
 def simulate_slab(sigma_a: float, sigma_s: float, g: float, eta: float, thickness: float,
                   photons: int, *, r_edges=None, theta: float = 0.0, xy_edges=None,
                   seed: int = 0, n_batches: int = 32, pool_size: int | None = None, device=None,
-                  dtype: torch.dtype = torch.float64, roulette_threshold: float = 1e-4,
+                  dtype: torch.dtype = torch.float32, roulette_threshold: float = 1e-4,
                   roulette_chance: float = 0.1, progress: bool = False,
                   max_iterations: int | None = None, compile: bool | str = "auto",
-                  events_per_call: int | None = None) -> MCResult:
+                  events_per_call: int | None = None, workers: int | None = None) -> MCResult:
     """Monte Carlo of a pencil beam entering a slab ``0 < z < thickness`` (outside index 1 on
     both sides). Arguments as :func:`simulate_halfspace`, plus ``thickness`` [mm] > 0; the
     result's ``T_total`` is the weight escaping through the bottom."""
     return _simulate("simulate_slab", sigma_a, sigma_s, g, eta, thickness, photons, r_edges,
                      theta, xy_edges, seed, n_batches, pool_size, device, dtype,
                      roulette_threshold, roulette_chance, progress, max_iterations, compile,
-                     events_per_call)
+                     events_per_call, workers)
