@@ -197,7 +197,10 @@ def test_far_throughput_is_the_volumes_vertex_to_vertex_solve(coarse_plate):
                 den[tv[k, s]] += tw[k, s] * ta[k]
         return num / np.maximum(den, 1e-300)
 
-    for p in rng.choice(g.n_pairs, 3, replace=False):
+    far = np.flatnonzero(g.pair_dist.numpy() > model.split_radius_mm)
+    near = np.flatnonzero(g.pair_dist.numpy() <= model.split_radius_mm)
+    assert near.size and float(g.pair_residual.detach()[0, near].abs().max()) == 0.0
+    for p in rng.choice(far, 3, replace=False):
         u, v = int(g.pair_u[p]), int(g.pair_v[p])
         ref = 0.5 * (vertex_exitance(u)[v] + vertex_exitance(v)[u])
         assert abs(T[p] - ref) <= 1e-6 * ref, (p, T[p], ref)

@@ -255,7 +255,8 @@ def hierarchical_from_volume(volume: VolumePrior, model, *, batch: int = 48,
       responses around it, ``G(u -> v)`` [mm^-2 per unit flux]; the stored (unordered) pair takes
       the reciprocal mean ``T(u, v) = (G(u -> v) + G(v -> u)) / 2`` and enters as the fixed
       pair residual ``r_uv = log(T(u, v) / T_phys(u, v))`` over the model's own physical value,
-      so the exported ONNX graph carries it unchanged;
+      so the exported ONNX graph carries it unchanged; pairs within the split radius keep the
+      profile's value (``r_uv = 0``: the voxel solve is not corrected near its source);
     - the local kernels stay the profile's with the top-layer maps (within the split radius the
       half-space solution of the local medium holds; the volume's vein crossings act on the far
       term).
@@ -305,6 +306,9 @@ def hierarchical_from_volume(volume: VolumePrior, model, *, batch: int = 48,
     tot = torch.zeros(V, dtype=torch.float64).index_add_(0, corner_v, wa)
     wn = wa / tot.clamp(min=1e-300)[corner_v]
     u, v = g.pair_u.cpu(), g.pair_v.cpu()
+    # pairs within the split radius keep the profile's value: the local kernels give their share
+    # back inside the window, and a voxel solve is 10-80 % off near its own source
+    far = g.pair_dist.cpu() > model.split_radius_mm
     res = torch.zeros(model.channels, u.numel(), dtype=torch.float64)
     solves = 0
     for c in range(model.channels):
@@ -317,7 +321,8 @@ def hierarchical_from_volume(volume: VolumePrior, model, *, batch: int = 48,
                 0, corner_v, wn[:, None] * M[corner_t])
             solves += Q.shape[1]
         T = 0.5 * (G[v, u] + G[u, v])
-        res[c] = torch.log(T.clamp(min=1e-300) / T_phys[c].clamp(min=1e-300))
+        res[c] = torch.where(far, torch.log(T.clamp(min=1e-300) / T_phys[c].clamp(min=1e-300)),
+                             torch.zeros_like(T))
         say(f"  volume -> T: channel {c} ({solves} solves, {time.perf_counter() - t0:.0f} s)")
     g.pair_residual.copy_(res.to(device=dev, dtype=dt))
     return {"solves": solves, "seconds": time.perf_counter() - t0,
