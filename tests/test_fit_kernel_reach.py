@@ -1,6 +1,6 @@
 """The local kernels must reach past the steep part of the profile: on a homogeneous flat plate
 (the simulator's analytic near field: exact near the hit) the prior with the TRUE coefficients
-predicts the 1.5-3 mm ring well with the automatic kernel size (3 mm at 0.5 mm texels, k = 13)
+predicts the 1.5-3 mm ring well with the automatic kernel size (4.5 mm at 0.5 mm texels, k = 19)
 and badly with k = 7, where the global term's vertex-level interpolation takes over at 1.5 mm."""
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ from torchsss.simulate import simulate_dataset
 
 
 def test_auto_kernel_size():
-    assert auto_kernel_size(1.0) == 7
-    assert auto_kernel_size(0.5) == 13
-    assert auto_kernel_size(0.25) == 15  # capped
+    assert auto_kernel_size(1.0) == 11
+    assert auto_kernel_size(0.5) == 19
+    assert auto_kernel_size(0.25) == 19  # capped
     assert auto_kernel_size(2.0) == 7
 
 
@@ -55,5 +55,5 @@ def _ring_error(ds, kernel_size):
 def test_automatic_kernel_reaches_past_the_steep_profile(plate):
     e_auto, e_7 = _ring_error(plate, 0), _ring_error(plate, 7)
     print(f"1.5-3 mm ring rel L2 with the true coefficients: auto {e_auto:.3f}, k=7 {e_7:.3f}")
-    assert e_auto < 0.07  # measured 0.054 (k = 7: 0.463)
+    assert e_auto < 0.07  # measured 0.019 with the exact handoff (0.054 split; k = 7: 0.214)
     assert e_auto < 0.3 * e_7

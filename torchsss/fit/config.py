@@ -40,8 +40,8 @@ __all__ = [
 LOSS_FORMS = ("asinh", "energy", "both")
 SELECT_MODES = ("validation", "last")
 PRIORS = ("local", "diffusion")
-LOCAL_RADIUS_MM = 3.0  # the automatic local kernel reaches this far from the hit
-MAX_AUTO_KERNEL = 15
+LOCAL_RADIUS_MM = 4.5  # the automatic local kernel reaches this far from the hit
+MAX_AUTO_KERNEL = 19
 
 
 def auto_kernel_size(pitch_mm: float) -> int:
@@ -62,11 +62,13 @@ class ModelConfig:
 
     ``material`` names the ``physics.materials`` preset of the initial (and homogeneous) maps;
     ``sigma_a``/``sigma_s_prime``/``eta`` override it (empty / 0 = the preset's).
-    ``kernel_size = 0`` (default) sizes the local kernels to reach ``LOCAL_RADIUS_MM`` (3 mm)
-    from the hit: the smallest odd ``k >= 7`` with ``(k // 2)`` texel pitches >= 3 mm, at most 15
-    (7 at 1 texel/mm, 13 at 2): the global term's vertex-level interpolation cannot follow the
-    steep profile within a few mm of the source (on a flat marble plate at 0.5 mm texels it is
-    2x low at 1.5-2 mm with ``k = 7``). ``split_radius_mm = 0`` is ``(k // 2)`` texel pitches;
+    ``kernel_size = 0`` (default) sizes the local kernels to reach ``LOCAL_RADIUS_MM`` (4.5 mm)
+    from the hit: the smallest odd ``k >= 7`` with ``(k // 2)`` texel pitches >= 4.5 mm, at most
+    19 (11 at 1 texel/mm, 19 at 2; 3 mm before the exact handoff: on the 40 mm veined plate at
+    0.5 mm texels, 4.5 mm took the held-out error beyond 2 mm from 0.368 to 0.264 and doubled
+    the fit's time): the global term's vertex-level interpolation cannot follow the steep
+    profile within a few mm of the source (on a flat marble plate at 0.5 mm texels it was 2x
+    low at 1.5-2 mm with ``k = 7``). ``split_radius_mm = 0`` is ``(k // 2)`` texel pitches;
     ``far_radius_mm = 0`` keeps every vertex pair beyond the split. ``residuals = false`` gives
     the physical model (maps and eta only); the per-part switches refine that. ``profile`` is
     the prior's radial profile: ``robin`` (the exact half-space diffusion solution; default),
