@@ -17,7 +17,12 @@ def device(request):
 def pytest_collection_modifyitems(config, items):
     skip_gpu = pytest.mark.skip(reason="needs a CUDA device")
     skip_hw = pytest.mark.skip(reason="needs rig hardware; set TORCHSSS_HARDWARE=1")
+    skip_compile = pytest.mark.skip(
+        reason="compiles torch.compile kernels into a cold cache (about 7 min on 2 cores); set "
+               "TORCHSSS_COMPILE_TESTS=1")
     for item in items:
+        if "compile" in item.keywords and os.environ.get("TORCHSSS_COMPILE_TESTS") != "1":
+            item.add_marker(skip_compile)
         if "gpu" in item.keywords and not torch.cuda.is_available():
             item.add_marker(skip_gpu)
         if "hardware" in item.keywords and os.environ.get("TORCHSSS_HARDWARE") != "1":

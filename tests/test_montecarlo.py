@@ -227,7 +227,7 @@ def test_cuda_h_function():
     assert r.energy_balance == pytest.approx(1.0, abs=1e-12)
 
 
-@pytest.mark.slow
+@pytest.mark.compile
 def test_compiled_kernel_h_function():
     # the torch.compile path runs the same physics (float32 state by default)
     r = mc.simulate_halfspace(0.1, 0.9, 0.0, 1.0, 200_000, seed=8, compile=True)
