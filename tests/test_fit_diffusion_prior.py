@@ -129,6 +129,11 @@ def test_a_restarted_fit_reuses_the_volume_and_repeats_the_result(tmp_path, plat
                  "--quiet", "--no-report"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "holds a volume of another config" in err[0], err
+    # --overwrite replaces the volume with the fit
+    assert main(["fit", "--data", str(plate), "--out", str(out), "--config", str(toml),
+                 "--quiet", "--no-report", "--overwrite"]) == 0
+    assert not read_checkpoint(out)["history"]["volume"]["reused"]
+    assert not list(out.parent.glob(".model.volume.npz.old-*"))
 
 
 def test_bad_prior_settings_are_one_line_errors(tmp_path, plate, capsys):

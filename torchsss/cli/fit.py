@@ -73,7 +73,10 @@ def run(args: argparse.Namespace) -> int:
         # checkpoint, split, report or summary: rank 0 does)
         fit_dataset(data, out, cfg, resume=args.resume, progress=False)
         return 0
-    with replacing(args.overwrite, out, split_path(out), report):
+    from torchsss.fit.volume import volume_path
+
+    # the diffusion prior's volume belongs to the fit it was made for: replaced with it
+    with replacing(args.overwrite, out, split_path(out), report, volume_path(out)):
         try:
             with writing(out):
                 res = fit_dataset(data, out, cfg, resume=args.resume, progress=not args.quiet)

@@ -268,7 +268,8 @@ def volume_start(model, dataset, data, fit_idx, val_idx, config, initial, *, out
         saved = load_volume(path)
         if saved["meta"].get("key") != key:
             raise TorchSSSValueError(f"volume_start(): {str(path)!r} holds a volume of another "
-                                     "config or data; remove it to fit a new one")
+                                     "config or data; remove it (or pass --overwrite) to fit a "
+                                     "new one")
     grid = saved["grid"] if saved else volume_grid(dataset, cfg.model.voxel_mm)
     vol = VolumePrior(grid, dataset.atlas, dataset.wavelengths_nm, sa.tolist(), ss.tolist(), eta,
                       dtype=getattr(torch, v.dtype), rtol=v.rtol, follow_depth=True)
