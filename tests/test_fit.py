@@ -326,15 +326,23 @@ class TestSelection:
 
 
 class TestCheckpoint:
+    _cache: dict = {}
+
     def _fitted(self, tmp_path):
-        cfg = small_config(optim={"steps": 3})
-        truth, build = truth_model(cfg)
-        data = synthetic_data(truth, list(range(0, truth.n_texels, 31)))
-        model, _ = F.build_model(plane_atlas(), cfg, 1)
+        """A 3-step fit's model and a fresh copy of its checkpoint in ``tmp_path`` (the fit runs
+        once per session: the tests below only read or damage their own copy)."""
+        if not self._cache:
+            cfg = small_config(optim={"steps": 3})
+            truth, build = truth_model(cfg)
+            data = synthetic_data(truth, list(range(0, truth.n_texels, 31)))
+            model, _ = F.build_model(plane_atlas(), cfg, 1)
+            first = tmp_path / "first.pt"
+            F.fit(model, data, cfg, out=first, build=build, progress=False,
+                  data_info={"root": "/nowhere", "atlas": "atlas.npz"})
+            self._cache.update(model=model, raw=first.read_bytes())
         path = tmp_path / "m.pt"
-        F.fit(model, data, cfg, out=path, build=build, progress=False,
-              data_info={"root": "/nowhere", "atlas": "atlas.npz"})
-        return model, path
+        path.write_bytes(self._cache["raw"])
+        return self._cache["model"], path
 
     def test_weights_only_round_trip(self, tmp_path):
         model, path = self._fitted(tmp_path)

@@ -27,7 +27,10 @@ def homogeneous_marble(tmp_path_factory):
 def _oracle_error(ds, profile):
     mat = materials.get("marble")
     cfg = load_config(overrides={"model": {
-        "profile": profile, "residuals": False, "kernel_size": 5,
+        # short kernels with the split handoff, as measured below: the exact handoff's global
+        # term overshoots within ~1 mm of the source at this vertex spacing (robin 0.331 with
+        # it), which is about the handoff, not the profile this test compares
+        "profile": profile, "residuals": False, "kernel_size": 5, "handoff": "split",
         "sigma_a": [float(v) for v in mat.sigma_a],
         "sigma_s_prime": [float(v) for v in mat.sigma_s_prime], "eta": float(mat.eta)}})
     model, _ = build_model(ds.atlas, cfg, len(ds.wavelengths_nm))

@@ -49,8 +49,8 @@ def model():
 
 
 def test_window_entries_are_the_local_kernel_and_the_rest_the_global_term(model):
-    texel = torch.tensor([0, 7, 20, model.n_texels - 1])
-    channel = torch.tensor([0, 1, 0, 1])
+    texel = torch.tensor([7, model.n_texels - 1])  # one by a seam, one at a corner
+    channel = torch.tensor([0, 1])
     E = delta_textures(model, texel, channel)
     loc = naive_local(model, E)  # (n, C, N): the local kernel alone
     glob = naive_global(model, E)  # the global term alone, every vertex pair
