@@ -505,7 +505,7 @@ def fit(model: HierarchicalTransfer, data: ImpulseData, config: FitConfig, *, tr
     t0 = time.perf_counter()  # the fit's time includes its homogeneous start
     if started is not None:
         history["volume"] = started
-    if (start == 0 and started is None and cfg.model.prior != "diffusion"
+    if (start == 0 and cfg.model.prior != "diffusion"
             and cfg.model.init == "homogeneous" and cfg.optim.init_steps
             and not model.prior.homogeneous):
         history["init_loss"] = homogeneous_start(model, data, fit_idx, cfg,

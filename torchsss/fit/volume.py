@@ -260,7 +260,8 @@ def volume_start(model, dataset, data, fit_idx, val_idx, config, initial, *, out
     t0 = time.perf_counter()
     cfg, v = config, config.volume
     fit_idx, val_idx = list(fit_idx), list(val_idx)
-    sa, ss, eta = (torch.as_tensor(initial[0]), torch.as_tensor(initial[1]), float(initial[2]))
+    sa, ss, eta = ([float(x) for x in initial[0]], [float(x) for x in initial[1]],
+                   float(initial[2]))
     key = _volume_key(cfg, data_sha)
     path = volume_path(out) if out is not None else None
     saved = None
@@ -271,7 +272,7 @@ def volume_start(model, dataset, data, fit_idx, val_idx, config, initial, *, out
                                      "config or data; remove it (or pass --overwrite) to fit a "
                                      "new one")
     grid = saved["grid"] if saved else volume_grid(dataset, cfg.model.voxel_mm)
-    vol = VolumePrior(grid, dataset.atlas, dataset.wavelengths_nm, sa.tolist(), ss.tolist(), eta,
+    vol = VolumePrior(grid, dataset.atlas, dataset.wavelengths_nm, sa, ss, eta,
                       dtype=getattr(torch, v.dtype), rtol=v.rtol, follow_depth=True)
     if saved:
         say(f"volume: read {path} ({vol.op.n} voxels)")
