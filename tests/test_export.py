@@ -17,6 +17,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from torchsss._checks import TorchSSSValueError
 from torchsss.deploy import (
     ExportError,
     ParityError,
@@ -403,6 +404,44 @@ class TestFrozenExport:
         with pytest.raises(ParityError, match=r"must match torch"):
             export_onnx(model, tmp_path / "b.onnx")
         assert list(tmp_path.iterdir()) == []
+
+    def test_model_past_the_protobuf_limit_keeps_its_weights_beside_it(self, tmp_path,
+                                                                        monkeypatch):
+        """A model whose weights pass ``EXTERNAL_DATA_BYTES`` (protobuf stops at 2 GiB) is
+        written as ``NAME.onnx`` + ``NAME.onnx.data`` (made tiny here), hashed in the sidecar,
+        loads in onnxruntime from its folder and matches the live model; a changed data file is
+        caught by ``read_sidecar``."""
+        import onnx
+        from onnx.external_data_helper import uses_external_data
+
+        import torchsss.deploy.onnx as deploy_onnx
+
+        monkeypatch.setattr(deploy_onnx, "EXTERNAL_DATA_BYTES", 1000)
+        model = self._model()
+        res = export_onnx(model, tmp_path / "big.onnx")
+        data = tmp_path / "big.onnx.data"
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["big.json", "big.onnx",
+                                                             "big.onnx.data"]
+        sc = res.sidecar
+        assert sc["onnx_data_file"] == data.name and sc["onnx_data_bytes"] == data.stat().st_size
+        proto = onnx.load(str(res.onnx_path), load_external_data=False)
+        assert any(uses_external_data(t) for t in proto.graph.initializer)
+        assert data.stat().st_mode == res.onnx_path.stat().st_mode  # readable like the model
+        assert sc["int32_index_buffers"] > 0 and res.max_rel_err <= 1e-5
+        meta, _ = read_sidecar(res.onnx_path)
+        sess = ort_session(res.onnx_path)
+        E = torch.rand(2, 2, *model.texture_size, dtype=torch.float64)
+        with torch.no_grad():
+            ref = model(E)
+        assert relative_error(run_onnx(sess, E.float()), ref)[0] < 2e-6
+        with open(data, "r+b") as f:
+            f.seek(100)
+            f.write(b"\x00\x01\x02\x03")
+        with pytest.raises(TorchSSSValueError, match="onnx_data_sha256"):
+            read_sidecar(res.onnx_path)
+        data.unlink()
+        with pytest.raises(TorchSSSValueError, match="must exist next to the model"):
+            read_sidecar(res.onnx_path)
 
     def test_live_export_still_available(self, tmp_path):
         res = export_onnx(self._model(), tmp_path / "l.onnx", freeze=False)

@@ -243,7 +243,8 @@ def _no_torchvision_notice(record: logging.LogRecord) -> bool:
     return not str(record.msg).startswith("torchvision is not installed")
 
 
-def _export_graph(model, x, path: str, opset: int, exporter: str) -> list[str]:
+def _export_graph(model, x, path: str, opset: int, exporter: str,
+                  external: bool = False) -> list[str]:
     """Run the exporter; returns the warnings it raised (as text).
 
     A full disk while the exporter writes ``path`` is re-raised as ``OSError(ENOSPC, ..., path)``
@@ -252,18 +253,19 @@ def _export_graph(model, x, path: str, opset: int, exporter: str) -> list[str]:
     reg_log = logging.getLogger(_REGISTRY_LOGGER)
     reg_log.addFilter(_no_torchvision_notice)
     try:
-        return _run_exporter(model, x, path, opset, exporter, log)
+        return _run_exporter(model, x, path, opset, exporter, log, external)
     finally:
         reg_log.removeFilter(_no_torchvision_notice)
 
 
-def _run_exporter(model, x, path: str, opset: int, exporter: str, log) -> list[str]:
+def _run_exporter(model, x, path: str, opset: int, exporter: str, log,
+                  external: bool = False) -> list[str]:
     with warnings.catch_warnings(record=True) as caught, contextlib.redirect_stdout(log):
         warnings.simplefilter("always")
         try:
             if exporter == "dynamo":
                 batch = torch.export.Dim("batch")
-                torch.onnx.export(model, (x,), path, dynamo=True, external_data=False,
+                torch.onnx.export(model, (x,), path, dynamo=True, external_data=external,
                                   opset_version=opset, input_names=[INPUT_NAME],
                                   output_names=[OUTPUT_NAME], dynamic_shapes=({0: batch},),
                                   verbose=False)
@@ -289,19 +291,68 @@ def _run_exporter(model, x, path: str, opset: int, exporter: str, log) -> list[s
     return [str(w.message) for w in caught if issubclass(w.category, UserWarning)]
 
 
-def _check_single_file(tmpdir: Path, name: str) -> None:
+# protobuf cannot serialize a message past 2 GiB: a model whose weights come near it keeps them
+# in one side file ``NAME.onnx.data`` (ONNX external data; onnxruntime reads it from the
+# model's folder); the margin covers the graph itself and the int32 rewrite's transients
+EXTERNAL_DATA_BYTES = 1_800_000_000
+
+
+def data_file_name(name: str) -> str:
+    """The external-data file of the model file ``name`` (``NAME.onnx.data``)."""
+    return f"{name}.data"
+
+
+def _weight_bytes(module: torch.nn.Module) -> int:
+    """Bytes of a module's parameters and buffers (what the exported initializers hold)."""
+    seen, total = set(), 0
+    for t in list(module.parameters()) + list(module.buffers()):
+        if id(t) not in seen:
+            seen.add(id(t))
+            total += t.numel() * t.element_size()
+    return total
+
+
+def _save_proto(proto, path: Path, external: bool) -> None:
+    import onnx
+
+    if not external:
+        onnx.save(proto, str(path))
+        return
+    data = path.parent / data_file_name(path.name)
+    if data.exists():
+        data.unlink()  # onnx appends to an existing data file
+    onnx.save(proto, str(path), save_as_external_data=True, all_tensors_to_one_file=True,
+              location=data.name, size_threshold=1024)
+
+
+def _load_proto(path: Path):
+    import onnx
+
+    return onnx.load(str(path))  # external data (if any) is read from the model's folder
+
+
+def _check_files(tmpdir: Path, name: str, external: bool) -> None:
+    """The export is ``name`` alone (weights inline) or, for a model past protobuf's limit,
+    ``name`` and its one data file ``NAME.onnx.data``; the ONNX checker passes."""
     import onnx
     from onnx.external_data_helper import uses_external_data
 
-    extra = sorted(p.name for p in tmpdir.iterdir() if p.name != name)
+    allowed = {name, data_file_name(name)} if external else {name}
+    extra = sorted(p.name for p in tmpdir.iterdir() if p.name not in allowed)
     if extra:
-        raise ExportError(f"export_onnx(): the export must be one self-contained .onnx file; "
-                          f"the exporter also wrote {extra}")
+        what = "one .onnx file and its data file" if external else "one self-contained .onnx file"
+        raise ExportError(f"export_onnx(): the export must be {what}; the exporter also wrote "
+                          f"{extra}")
     m = onnx.load(str(tmpdir / name), load_external_data=False)
-    ext = [t.name for t in m.graph.initializer if uses_external_data(t)]
-    if ext:
+    ext = [t for t in m.graph.initializer if uses_external_data(t)]
+    if ext and not external:
         raise ExportError(f"export_onnx(): the export must hold its weights inline; "
-                          f"{len(ext)} initializers reference external data ({ext[:3]})")
+                          f"{len(ext)} initializers reference external data "
+                          f"({[t.name for t in ext[:3]]})")
+    locations = {e.value for t in ext for e in t.external_data if e.key == "location"}
+    if locations - {data_file_name(name)}:
+        raise ExportError(f"export_onnx(): external data must live in "
+                          f"{data_file_name(name)!r}; the model names {sorted(locations)}")
     onnx.checker.check_model(str(tmpdir / name))
 
 
@@ -416,27 +467,28 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
     tmpdir = Path(tempfile.mkdtemp(prefix=f".{out.stem}.", suffix=".export", dir=out.parent))
     try:
         tmp_onnx = tmpdir / out.name
+        tmp_data = tmpdir / data_file_name(out.name)
+        external = _weight_bytes(graph_model) > EXTERNAL_DATA_BYTES
         t0 = time.perf_counter()
-        export_warnings = _export_graph(graph_model, x, str(tmp_onnx), opset, exporter)
-        _check_single_file(tmpdir, out.name)
+        export_warnings = _export_graph(graph_model, x, str(tmp_onnx), opset, exporter,
+                                        external)
+        if not external and tmp_data.exists():  # the exporter's own size rule went external
+            external = True
+        _check_files(tmpdir, out.name, external)
         n_int32 = 0
         if frozen is not None:
-            import onnx
-
-            proto, n_int32 = narrow_indices(onnx.load(str(tmp_onnx)))
+            proto, n_int32 = narrow_indices(_load_proto(tmp_onnx))
             proto, n_bypass = bypass_batch_expand(proto)
             if n_int32 or n_bypass:
-                onnx.save(proto, str(tmp_onnx))
-                _check_single_file(tmpdir, out.name)
+                _save_proto(proto, tmp_onnx, external)
+                _check_files(tmpdir, out.name, external)
             del proto
         n_folded = 0
         if fold:
-            import onnx
-
-            proto, n_folded = fold_constants(onnx.load(str(tmp_onnx)))
+            proto, n_folded = fold_constants(_load_proto(tmp_onnx))
             if n_folded:
-                onnx.save(proto, str(tmp_onnx))
-                _check_single_file(tmpdir, out.name)
+                _save_proto(proto, tmp_onnx, external)
+                _check_files(tmpdir, out.name, external)
         t1 = time.perf_counter()
 
         # parity: the same inputs through eager torch and onnxruntime
@@ -480,6 +532,10 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
             "onnx_file": out.name,
             "onnx_sha256": sha256_file(tmp_onnx),
             "onnx_bytes": tmp_onnx.stat().st_size,
+            # a model past protobuf's 2 GiB keeps its weights in one side file next to it
+            "onnx_data_file": tmp_data.name if external else None,
+            "onnx_data_sha256": sha256_file(tmp_data) if external else None,
+            "onnx_data_bytes": tmp_data.stat().st_size if external else None,
             "input": {"name": INPUT_NAME, "shape": ["batch", C, H, W], "dtype": "float32",
                       "quantity": "flux entering the surface per texel, after the entry "
                                   "Fresnel term", "unit": UNITS["input"]},
@@ -522,7 +578,11 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
         validate_sidecar(sidecar)
         js = out.with_suffix(".json")
         write_json(tmpdir / js.name, sidecar)  # created 0o666 & ~umask, like any open()
-        # the .onnx first, then its sidecar: a sidecar never names a model that is not there
+        # the data file, the .onnx, then its sidecar: a sidecar never names a model that is not
+        # there, nor a model its weights
+        if external:
+            os.chmod(tmp_data, tmp_onnx.stat().st_mode & 0o777)  # readable like the model
+            os.replace(tmp_data, out.parent / tmp_data.name)
         os.replace(tmp_onnx, out)
         os.replace(tmpdir / js.name, js)
         return ExportResult(onnx_path=out, sidecar_path=js, sidecar=sidecar)

@@ -81,6 +81,11 @@ def validate_sidecar(meta: dict, *, where: str = "sidecar") -> dict:
         if s["shape"][1:] != [meta["channels"], *ts]:
             raise TorchSSSValueError(f"{fn}(): {where} {side} shape must be [batch, "
                                      f"{meta['channels']}, {ts[0]}, {ts[1]}]; got {s['shape']!r}")
+    data = meta.get("onnx_data_file")
+    if data is not None and (not isinstance(data, str) or "/" in data or "\\" in data
+                             or not isinstance(meta.get("onnx_data_sha256"), str)):
+        raise TorchSSSValueError(f"{fn}(): {where} onnx_data_file must be a file name next to "
+                                 f"the model, with its onnx_data_sha256; got {data!r}")
     p = meta["parity"]
     for k in ("max_rel_err", "rel_l2_err", "tolerance"):
         if not isinstance(p.get(k), (int, float)):
@@ -120,4 +125,13 @@ def read_sidecar(path, *, check_hash: bool = True) -> tuple[dict, Path]:
     if check_hash and sha256_file(onnx_path) != meta["onnx_sha256"]:
         raise TorchSSSValueError(f"{fn}(): {str(onnx_path)!r} must match the onnx_sha256 in "
                                  f"{str(js)!r}; the file has changed since export")
+    data = meta.get("onnx_data_file")
+    if data:  # a model past protobuf's 2 GiB: its weights live in this side file
+        dp = js.parent / data
+        if not dp.is_file():
+            raise TorchSSSValueError(f"{fn}(): the weights file {str(dp)!r} named by "
+                                     f"{str(js)!r} must exist next to the model; it does not")
+        if check_hash and sha256_file(dp) != meta.get("onnx_data_sha256"):
+            raise TorchSSSValueError(f"{fn}(): {str(dp)!r} must match the onnx_data_sha256 in "
+                                     f"{str(js)!r}; the file has changed since export")
     return meta, onnx_path

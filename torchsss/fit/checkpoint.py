@@ -83,6 +83,8 @@ def build_description(model: HierarchicalTransfer) -> dict:
         "learn_eta": bool(p.log_eta_minus_1.requires_grad),
         "profile": p.profile,
         "handoff": model.handoff,
+        # how the global pattern was bounded (information: the pairs themselves are state)
+        "pattern": getattr(g, "pattern", None),
     }
 
 
@@ -118,6 +120,7 @@ def model_from_checkpoint(ckpt: dict) -> HierarchicalTransfer:
                 texel_factor=bool(b["texel_factor"]),
                 footprint_samples=int(b["footprint_samples"]),
             )
+            glob.pattern = b.get("pattern")
             mod = ModulationTexture(s["modulation.valid_index"], ts, prior.channels,
                                     learnable=bool(b["modulation"]))
         finally:

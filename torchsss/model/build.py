@@ -6,12 +6,13 @@
   constant initial coefficients, the default split radius (the disk inscribed in the kernel
   window) and the vertex-pair pattern (``geometry.operators.vertex_pairs``) beyond it.
 
-Imports ``torchsss._checks``, ``torchsss.geometry`` and the model's own files; never fit, deploy or
-anything above the model.
+Imports ``torchsss._checks``, ``torchsss.geometry``, ``torchsss.physics`` (the profiles' energy
+radius) and the model's own files; never fit, deploy or anything above the model.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from torchsss._checks import TorchSSSValueError
@@ -20,6 +21,7 @@ from torchsss.model.global_term import GlobalTransfer, ModulationTexture
 from torchsss.model.hierarchical import HierarchicalTransfer
 from torchsss.model.local_term import LocalTransfer
 from torchsss.model.prior import PhysicalPrior
+from torchsss.physics.profiles import energy_beyond, energy_radius
 
 __all__ = ["build_transfer", "texel_geometry_from_atlas"]
 
@@ -97,6 +99,7 @@ def build_transfer(
     max_pairs: int | None = None,
     profile: str = "robin",
     handoff: str = "exact",
+    far_energy: float | None = None,
 ) -> HierarchicalTransfer:
     """Build a ``HierarchicalTransfer`` on an ``Atlas`` with constant initial coefficients.
 
@@ -107,11 +110,19 @@ def build_transfer(
         split_radius_mm: near/far split; default ``(k // 2)`` texel pitches, the radius of the
             disk inscribed in the kernel window (pitch = median ``sqrt(area)``).
         far_radius_mm: outer radius of the global pattern; default the mesh's bounding-box
-            diagonal (every pair).
+            diagonal (every pair), or with ``far_energy`` the profile's energy radius.
+        far_energy: with ``far_radius_mm`` unset, the pattern stops where the prior's profile
+            (initial coefficients, widest channel) has at most this share of its energy left
+            (:func:`torchsss.physics.profiles.energy_radius`); and if even that radius would
+            hold more than ``max_pairs`` pairs, the radius shrinks until it holds ``max_pairs``
+            (the pattern is quadratic in the vertex count: 1e5 vertices within 50 mm hold
+            ~1e8 pairs). ``model.global_.pattern`` reports the radius, the pair count and the
+            share of the profile's energy beyond the radius (what the dropped pairs carry).
         residuals: default for every learned correction (``pair_residual``, ``vertex_residual``,
             ``texel_residual``, ``texel_factor``, ``modulation``, the radial correction) unless
             set one by one.
-        max_pairs: raise if the pattern would hold more pairs.
+        max_pairs: raise if the pattern within an explicit ``far_radius_mm`` (or every pair,
+            without ``far_energy``) would hold more pairs.
         profile: the prior's radial profile (``torchsss.physics.profiles.PROFILES``).
         handoff: ``exact`` (default): the global pattern holds every vertex pair and the local
             kernels give back its share inside their window (``HierarchicalTransfer``); ``split``:
@@ -127,8 +138,14 @@ def build_transfer(
         split_radius_mm = max(kernel_size // 2, 0.5) * pitch
     verts = geo["vertices"]
     diag = float((verts.max(0).values - verts.min(0).values).norm())
+    auto = far_radius_mm is None and bool(far_energy)
     if far_radius_mm is None:
         far_radius_mm = diag * 1.001 + 1e-6
+        if auto:
+            far_radius_mm = min(far_radius_mm, energy_radius(
+                profile, sigma_a, sigma_s_prime, eta, float(far_energy))[0])
+            if max_pairs is not None:
+                far_radius_mm = _radius_for_pairs(verts, far_radius_mm, int(max_pairs))
     if not far_radius_mm > split_radius_mm:
         raise TorchSSSValueError(
             f"{fn}(): far_radius_mm must exceed split_radius_mm={split_radius_mm:g}; got "
@@ -178,7 +195,37 @@ def build_transfer(
     mod = ModulationTexture(
         geo["valid_index"], geo["texture_size"], prior.channels, learnable=opt["modulation"]
     )
+    glob.pattern = {
+        "far_radius_mm": float(far_radius_mm), "pairs": int(u.numel()),
+        "every_pair": bool(far_radius_mm > diag),
+        # the share of the (initial) profile's energy beyond the radius: what the pairs the
+        # pattern leaves out would carry
+        "energy_beyond": 0.0 if far_radius_mm > diag else energy_beyond(
+            profile, sigma_a, sigma_s_prime, eta, float(far_radius_mm)),
+    }
     return HierarchicalTransfer(glob, loc, mod, handoff=handoff)
+
+
+def _radius_for_pairs(verts: torch.Tensor, radius: float, max_pairs: int) -> float:
+    """``radius``, or the largest radius below it whose pattern holds at most ``max_pairs``
+    vertex pairs (exact counts by ``cKDTree.count_neighbors``, without listing the pairs)."""
+    from scipy.spatial import cKDTree
+
+    v = verts.detach().double().cpu().numpy()
+    tree = cKDTree(v)
+
+    def count(r):
+        return (np.asarray(tree.count_neighbors(tree, r), np.int64) - len(v)) // 2
+
+    if int(count(radius)) <= max_pairs:
+        return float(radius)
+    lo, hi = 0.0, float(radius)
+    for _ in range(4):  # 4 rounds of 64 radii: the radius to 1e-7 of its value
+        rs = np.linspace(lo, hi, 66)[1:-1]
+        ok = count(rs) <= max_pairs
+        lo = float(rs[ok].max()) if ok.any() else lo
+        hi = float(rs[~ok].min()) if (~ok).any() else hi
+    return lo
 
 
 def _pairs(verts: torch.Tensor, radius: float):

@@ -147,6 +147,9 @@ class GlobalTransfer(TexelSpace):
         self.register_buffer("pair_u", lo)
         self.register_buffer("pair_v", hi)
         self.n_vertices = V
+        # how the pattern was bounded (``build_transfer`` sets it: radius, pairs, the energy the
+        # profile carries beyond the radius); information only, not state
+        self.pattern: dict | None = None
         self._derive()
         dmin = prior.split_radius_mm if min_pair_distance_mm is None else float(
             min_pair_distance_mm)

@@ -98,33 +98,52 @@ class HierarchicalTransfer(nn.Module):
             self._derive_handoff()
 
     # -- the exact handoff between the terms ------------------------------------------------
-    def _derive_handoff(self) -> None:
+    def _derive_handoff(self, chunk: int = 1 << 22) -> None:
         """For every near kernel entry ``(t, j)`` (source ``s`` = the neighbour in slot ``j``),
         the vertex pairs ``(a, b)`` of the global pattern that carry flux from ``s`` to ``t``
-        (``a`` a corner of ``t``'s triangle, ``b`` of ``s``'s, ``a != b``) and their weights
+        (``a`` a corner of ``t``'s triangle, ``b`` of ``s``'s, ``a != b``) with the weights
         ``P_ta P_sb``: the global term's share of the entry, ``C[t, j] = sum_ab P_ta T(a, b)
-        P_sb``, which the local kernel gives back (``local_weights``)."""
+        P_sb``, which the local kernel gives back (``local_weights``).
+
+        Stored lean, since at DISCO size there are ~1e8 near entries: per entry only its flat
+        index ``t k^2 + j`` (``ho_flat``, row-major sorted) and its triangle pair (``ho_fp``,
+        int32, into ``fp_pair``); per distinct (exit triangle, source triangle) pair the 9
+        pattern pairs of its corners (``fp_pair (FP, 9)``, with ``fp_ok`` where the pattern
+        holds the pair); the weights ``P_ta P_sb`` are recomputed from the texels' barycentric
+        weights where they are used (12 bytes per entry instead of 88)."""
         g, loc = self.global_, self.local
         V, K2 = g.n_vertices, loc.kernel_size**2
         t, j = torch.nonzero(loc.near, as_tuple=True)
         if g.n_pairs == 0:  # no global pairs: nothing to give back
             t, j = t[:0], j[:0]
-        src = loc.table[t, j]
-        a = g.texel_vertices[t][:, :, None].expand(-1, 3, 3)
-        b = g.texel_vertices[src][:, None, :].expand(-1, 3, 3)
-        w = g.texel_weights[t][:, :, None] * g.texel_weights[src][:, None, :]
-        key = torch.minimum(a, b) * V + torch.maximum(a, b)
+        # triangles as the texels' corner triples (texels on one face share theirs)
+        tri, tri_of = torch.unique(g.texel_vertices, dim=0, return_inverse=True)
+        F = tri.shape[0]
+        fkey = torch.empty_like(t)
+        for a in range(0, t.numel(), chunk):  # (exit triangle, source triangle) of each entry
+            ts, js = t[a:a + chunk], j[a:a + chunk]
+            fkey[a:a + chunk] = tri_of[ts] * F + tri_of[loc.table[ts, js]]
+        fp, ho_fp = torch.unique(fkey, return_inverse=True)
+        del fkey
+        ca = tri[fp // F][:, :, None].expand(-1, 3, 3)
+        cb = tri[fp % F][:, None, :].expand(-1, 3, 3)
+        key = (torch.minimum(ca, cb) * V + torch.maximum(ca, cb)).reshape(-1)
         gkey = g.pair_u * V + g.pair_v
         order = torch.argsort(gkey)
         skey = gkey[order]
-        pos = torch.searchsorted(skey, key.reshape(-1)).clamp(max=max(skey.numel() - 1, 0))
-        found = (skey[pos] == key.reshape(-1)) & (a != b).reshape(-1) & (w.reshape(-1) > 0)
+        pos = torch.searchsorted(skey, key).clamp(max=max(skey.numel() - 1, 0))
+        found = (skey[pos] == key) & (ca != cb).reshape(-1)
         pair = torch.where(found, order[pos], torch.zeros_like(pos))
         self.register_buffer("ho_flat", t * K2 + j, persistent=False)  # sorted (row-major)
-        self.register_buffer("ho_t", t, persistent=False)
-        self.register_buffer("ho_pair", pair.reshape(-1, 9).to(torch.int32), persistent=False)
-        self.register_buffer("ho_weight", torch.where(found, w.reshape(-1), torch.zeros_like(
-            w.reshape(-1))).reshape(-1, 9), persistent=False)
+        self.register_buffer("ho_fp", ho_fp.to(torch.int32), persistent=False)
+        self.register_buffer("fp_pair", pair.reshape(-1, 9), persistent=False)
+        self.register_buffer("fp_ok", found.reshape(-1, 9), persistent=False)
+
+    def _entry_weights(self, t: torch.Tensor, j: torch.Tensor) -> torch.Tensor:
+        """``P_ta P_sb`` of near entries ``(t, j)``: ``(n, 9)``, row-major in ``(a, b)``."""
+        g = self.global_
+        s = self.local.table[t, j]
+        return (g.texel_weights[t][:, :, None] * g.texel_weights[s][:, None, :]).reshape(-1, 9)
 
     def handoff_values(self, T: torch.Tensor | None = None, rho: torch.Tensor | None = None,
                        chunk: int = 1 << 20) -> torch.Tensor:
@@ -132,13 +151,19 @@ class HierarchicalTransfer(nn.Module):
         global term adds inside the local window (``handoff = "exact"`` only)."""
         T = self.global_.values() if T is None else T
         rho = self.modulation.rho() if rho is None else rho
+        K2 = self.local.kernel_size**2
+        # the corner pairs' throughput of each triangle pair, (C, FP, 9), zero where the pattern
+        # has no pair (a shared corner)
+        M = T.index_select(1, self.fp_pair.reshape(-1)).reshape(T.shape[0], -1, 9)
+        M = M * self.fp_ok
         parts = []
-        for a in range(0, self.ho_pair.shape[0], chunk):
-            pr = self.ho_pair[a:a + chunk].reshape(-1).long()
-            Tv = T.index_select(1, pr).reshape(T.shape[0], -1, 9)
-            parts.append((Tv * self.ho_weight[a:a + chunk]).sum(-1))
-        h = torch.cat(parts, 1) if parts else T.new_zeros(T.shape[0], 0)
-        return h * rho.index_select(1, self.ho_t)
+        for a in range(0, self.ho_flat.numel(), chunk):
+            flat = self.ho_flat[a:a + chunk]
+            t = flat // K2
+            w = self._entry_weights(t, flat % K2)
+            Mv = M.index_select(1, self.ho_fp[a:a + chunk].long())
+            parts.append((Mv * w).sum(-1) * rho.index_select(1, t))
+        return torch.cat(parts, 1) if parts else T.new_zeros(T.shape[0], 0)
 
     def local_weights(self, T: torch.Tensor | None = None,
                       rho: torch.Tensor | None = None) -> torch.Tensor:
@@ -160,9 +185,11 @@ class HierarchicalTransfer(nn.Module):
         rep, t, j = self.local.source_entries(texel)
         e = torch.searchsorted(self.ho_flat, t * K2 + j)
         c = channel.index_select(0, rep)
-        pr = self.ho_pair.index_select(0, e).reshape(-1).long()
+        fp = self.ho_fp.index_select(0, e).long()
+        pr = self.fp_pair.index_select(0, fp).reshape(-1)
         Tv = self.global_.values_at(pr, c.repeat_interleave(9)).reshape(-1, 9)
-        h = (Tv * self.ho_weight.index_select(0, e)).sum(1) * rho[c, t]
+        w = self._entry_weights(t, j) * self.fp_ok.index_select(0, fp)
+        h = (Tv * w).sum(1) * rho[c, t]
         return rep * self.n_texels + t, -h
 
     @property
