@@ -342,6 +342,21 @@ def test_check_export_refuses_a_sidecar_without_mesh(tmp_path):
         check_export(d / "marble_sphere.onnx")
 
 
+def test_check_export_refuses_a_model_with_external_weights(tmp_path):
+    """A model past protobuf's 2 GiB (weights in NAME.onnx.data) is refused in one line."""
+    from torchsss.io.files import sha256_file
+
+    d = tmp_path / "e"
+    shutil.copytree(EXPORT.parent, d)
+    (d / "marble_sphere.onnx.data").write_bytes(b"\0" * 64)
+    meta = json.loads((d / "marble_sphere.json").read_text())
+    meta.update(onnx_data_file="marble_sphere.onnx.data", onnx_data_bytes=64,
+                onnx_data_sha256=sha256_file(d / "marble_sphere.onnx.data"))
+    (d / "marble_sphere.json").write_text(json.dumps(meta))
+    with pytest.raises(ViewError, match=r"keeps 0.0 GB of them in 'marble_sphere.onnx.data'"):
+        check_export(d / "marble_sphere.onnx")
+
+
 @pytest.mark.onnx
 @needs_browser
 def test_dragging_on_the_object_moves_the_light(sphere_page):

@@ -90,6 +90,13 @@ def check_export(model) -> dict:
         meta, onnx_path = read_sidecar(p)
     except ValueError as exc:
         raise ViewError(str(exc)) from None
+    if meta.get("onnx_data_file"):
+        gb = (meta.get("onnx_data_bytes") or 0) / 1e9
+        raise ViewError(f"the viewer loads models that hold their weights inline (under "
+                        f"protobuf's 2 GiB, within a browser's WebAssembly memory); "
+                        f"{str(onnx_path)!r} keeps {gb:.1f} GB of them in "
+                        f"{meta['onnx_data_file']!r}: relight it with `torchsss relight` or "
+                        f"a renderer's onnxruntime")
     folder = onnx_path.parent
     files = {onnx_path.name: onnx_path, onnx_path.with_suffix(".json").name:
              onnx_path.with_suffix(".json")}
