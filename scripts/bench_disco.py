@@ -87,16 +87,18 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--config", type=Path, default=None,
+                    help="a FIT.toml to build from (default: the fit's defaults)")
     ap.add_argument("--export", action="store_true", help="also export to ONNX and relight")
     ap.add_argument("--json", type=Path, default=None, help="write the report here too")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    from torchsss.fit import FitConfig, build_model
+    from torchsss.fit import FitConfig, build_model, load_config
     from torchsss.fit.loop import ImpulseData, fit
     from torchsss.geometry import atlas as atlas_mod
     from torchsss.geometry import mesh as mesh_mod
 
-    rep: dict = {"threads": args.threads}
+    rep: dict = {"threads": args.threads, "config": str(args.config) if args.config else None}
     t0 = time.perf_counter()
     mesh = mesh_mod.builtin("torus", args.size_mm, n_faces=2 * args.vertices)
     tpm = math.sqrt(args.texels / float(mesh.area))
@@ -107,7 +109,7 @@ def main(argv=None) -> int:
                     "seconds": round(time.perf_counter() - t0, 1)}
     print(f"mesh {rep['mesh']}, atlas {rep['atlas']}", flush=True)
 
-    cfg = FitConfig()
+    cfg = load_config(args.config) if args.config else FitConfig()
     cfg.threads = args.threads
     cfg.model.kernel_size = args.kernel_size
     base = rss_mb()[0]
@@ -131,7 +133,8 @@ def main(argv=None) -> int:
     with torch.no_grad():
         resp = model.impulse_response(texel, channel).float()
     noise = 0.02 * resp.abs() + 1e-9
-    data = ImpulseData([f"i{i}" for i in range(n)], texel, channel, torch.ones(n, dtype=torch.float64),
+    data = ImpulseData([f"i{i}" for i in range(n)], texel, channel,
+                       torch.ones(n, dtype=torch.float64),
                        (resp + noise * torch.randn(resp.shape, generator=g)).clamp(min=0),
                        noise, torch.ones(n, N, dtype=torch.bool))
     del resp

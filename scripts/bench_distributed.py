@@ -11,6 +11,7 @@ on a CPU-bound fit, with equal results.
 
     .venv/bin/python scripts/bench_distributed.py                    # simulates a small sphere
     .venv/bin/python scripts/bench_distributed.py --data DIR --steps 100 --nproc 2 --json
+    .venv/bin/python scripts/bench_distributed.py --data DIR --model texel_residual=false
 """
 
 from __future__ import annotations
@@ -43,6 +44,8 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--nproc", type=int, default=2)
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    ap.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
+                    help="a [model] key for both fits, TOML syntax (e.g. texel_residual=false)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
@@ -59,7 +62,9 @@ def main(argv=None) -> int:
         toml = tmp / "FIT.toml"
         toml.write_text(f'threads = 1\ndtype = "{args.dtype}"\ncheckpoint_every = 0\n'
                         f"eval_every = 0\n[optim]\nsteps = {args.steps}\n"
-                        f"batch_size = {args.batch_size}\ninit_steps = {args.steps // 2}\n")
+                        f"batch_size = {args.batch_size}\ninit_steps = {args.steps // 2}\n"
+                        + ("[model]\n" + "".join(f"{kv}\n" for kv in args.model)
+                           if args.model else ""))
         common = ["fit", "--data", str(root), "--config", str(toml), "--quiet", "--no-report",
                   "--json"]
         one, wall1 = _run([sys.executable, "-m", "torchsss", *common, "--out",
@@ -85,6 +90,7 @@ def main(argv=None) -> int:
     out = {
         "data": str(root), "steps": args.steps, "init_steps": args.steps // 2,
         "batch_size": args.batch_size, "dtype": args.dtype, "nproc": args.nproc,
+        "model": args.model,
         "one_process_fit_s": one["seconds"], "n_process_fit_s": many["seconds"],
         "one_process_wall_s": wall1, "n_process_wall_s": walln,
         "speedup_fit": one["seconds"] / many["seconds"],

@@ -107,3 +107,21 @@ class TestLocalTransfer:
             return torch.func.functional_call(loc, dict(zip(names, xs, strict=True)), (E,))
 
         assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-8, rtol=1e-5)
+
+
+def test_weights_by_row_chunks_equal_the_whole():
+    """Without a gradient (freezing, export) the kernels are evaluated by chunks of rows; the
+    result is the one-pass evaluation exactly, texel factors and residuals included."""
+    from model_fixtures import make_model, plane_geometry
+
+    torch.manual_seed(0)
+    m = make_model(plane_geometry(H=6, W=8, k=5, two_charts=True), split=1.01)
+    m.local.texel_factor = torch.nn.Parameter(0.1 * torch.randn(m.channels, m.n_texels))
+    with torch.no_grad():
+        for p in m.residual_parameters():
+            p.normal_(0.0, 0.1)
+    whole = m.local.weights()  # with a gradient: one pass
+    with torch.no_grad():
+        for rows in (1, 7, 48):
+            part = m.local.weights(chunk_entries=rows * m.channels * 25)
+            assert torch.equal(part, whole.detach()), rows

@@ -451,7 +451,12 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
             raise ExportError(f"{fn}(): atlas must name an existing file; got {str(atlas)!r}")
         atlas_sha = sha256_file(atlas)
 
-    m = copy.deepcopy(model).float().eval()
+    # a float32 HierarchicalTransfer is frozen and read in place, never written (it has no
+    # train/eval-dependent layer): a copy of a DISCO-size model would hold another 7 GB
+    in_place = freeze and isinstance(model, HierarchicalTransfer) and all(
+        t.dtype == torch.float32 for t in (*model.parameters(), *model.buffers())
+        if t.is_floating_point())
+    m = model if in_place else copy.deepcopy(model).float().eval()
     frozen = None
     if freeze and isinstance(m, HierarchicalTransfer):
         with torch.no_grad():

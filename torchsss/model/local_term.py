@@ -190,34 +190,54 @@ class LocalTransfer(TexelSpace):
             logres = logres + b.index_select(0, ft) + b.index_select(0, fs)
         return val * logres.exp()
 
-    def weights(self) -> torch.Tensor:
+    def weights(self, chunk_entries: int = 1 << 24) -> torch.Tensor:
         """The kernels ``(C, N, k*k)`` [mm^-2 per unit flux entering the neighbour]; 0 where the
-        slot has no neighbour or it lies beyond the split radius."""
+        slot has no neighbour or it lies beyond the split radius.
+
+        Without a gradient (freezing, export) the kernels are evaluated ``chunk_entries`` at a
+        time, by rows of texels: the evaluation holds about ten ``(C, rows, k*k)`` temporaries,
+        14 GB at once at DISCO size (1e6 texels, k = 11) otherwise."""
+        C, N, K2 = self.prior.channels, self.n_texels, self.kernel_size**2
+        rows = max(1, chunk_entries // (C * K2))
+        if torch.is_grad_enabled() or rows >= N:
+            return self._weights_rows(0, N)
+        out = None
+        for a in range(0, N, rows):
+            part = self._weights_rows(a, min(a + rows, N))
+            if out is None:
+                out = part.new_empty(C, N, K2)
+            out[:, a:a + part.shape[1]] = part
+        return out
+
+    def _weights_rows(self, a: int, b: int) -> torch.Tensor:
+        """``weights()[:, a:b]``: the kernels of the valid texels ``a .. b-1``."""
         la, ls = self.prior.texel_log_params()
         C, N = la.shape
+        n = b - a
         K2 = self.kernel_size**2
-        nbc = self.table.clamp(min=0).reshape(-1)
-        la_s = la.index_select(1, nbc).reshape(C, N, K2)
-        ls_s = ls.index_select(1, nbc).reshape(C, N, K2)
-        la_p = 0.5 * (la[:, :, None] + la_s)
-        ls_p = 0.5 * (ls[:, :, None] + ls_s)
+        nbc = self.table[a:b].clamp(min=0).reshape(-1)
+        dist = self.dist[a:b]
+        la_s = la.index_select(1, nbc).reshape(C, n, K2)
+        ls_s = ls.index_select(1, nbc).reshape(C, n, K2)
+        la_p = 0.5 * (la[:, a:b, None] + la_s)
+        ls_p = 0.5 * (ls[:, a:b, None] + ls_s)
         # Centre rule everywhere, then the footprint average on the innermost 3x3 slots.
-        val = self.prior.rd(self.dist, la_p.exp(), ls_p.exp())
+        val = self.prior.rd(dist, la_p.exp(), ls_p.exp())
         fj = self.fp_j
         foot = self.prior.footprint_rd(
-            self.dist.index_select(1, fj), self.h_src.index_select(1, fj),
+            dist.index_select(1, fj), self.h_src[a:b].index_select(1, fj),
             self.slot_cos.index_select(0, fj), self.slot_sin.index_select(0, fj),
             la_p.index_select(2, fj).exp(), ls_p.index_select(2, fj).exp(),
             self.footprint_samples,
         )
-        val = val.scatter(2, fj.reshape(1, 1, -1).expand(C, N, -1), foot)
-        logres = self.prior.radial_log(self.dist)
+        val = val.scatter(2, fj.reshape(1, 1, -1).expand(C, n, -1), foot)
+        logres = self.prior.radial_log(dist)
         if self.texel_residual is not None:
-            logres = logres + self.texel_residual
+            logres = logres + self.texel_residual[:, a:b]
         if self.texel_factor is not None:
-            b = self.texel_factor
-            logres = logres + b[:, :, None] + b.index_select(1, nbc).reshape(C, N, K2)
-        return val * logres.exp() * self.near.to(val.dtype)
+            f = self.texel_factor
+            logres = logres + f[:, a:b, None] + f.index_select(1, nbc).reshape(C, n, K2)
+        return val * logres.exp() * self.near[a:b].to(val.dtype)
 
     def apply(self, E: torch.Tensor, Wk: torch.Tensor | None = None) -> torch.Tensor:
         """``L(E)`` for ``E`` ``(B, C, H, W)`` without the shape check (internal)."""
