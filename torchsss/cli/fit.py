@@ -26,12 +26,19 @@ def register(subparsers) -> None:
             "holds any subset of the config keys (docs/transfer.md);"
             " unknown keys are an error. Under torchrun (torchrun --nproc-per-node N -m "
             "torchsss fit ...) each step's impulses are split across the N processes and "
-            "their gradients summed: the same result as one process; rank 0 writes."
+            "their gradients summed: the same result as one process; rank 0 writes. "
+            "Datasets larger than memory stream ([impulses] load, memory_mb): the EXRs are "
+            "decoded as the batches need them, or read from a pack (--packed, torchsss pack)."
         ),
     )
     p.add_argument("--data", required=True, metavar="DIR", help="impulse dataset folder (v1)")
     p.add_argument("--out", required=True, metavar="MODEL.pt", help="checkpoint to write")
     p.add_argument("--config", metavar="FIT.toml", help="fit configuration (TOML)")
+    p.add_argument("--packed", metavar="PACK", default=None,
+                   help="read the impulse rows from PACK, a packed copy of --data made by "
+                        "torchsss pack (checked against --data's manifest), instead of "
+                        "decoding its EXRs; [impulses] in FIT.toml says whether the rows are "
+                        "held in memory or streamed")
     p.add_argument("--resume", action="store_true",
                    help="continue from the checkpoint OUT (same config and data)")
     add_overwrite(p)
@@ -56,6 +63,9 @@ def run(args: argparse.Namespace) -> int:
     if not (data / "manifest.json").is_file():
         raise CLIError(f"--data must be an impulse dataset folder with a manifest.json; got "
                        f"{str(data)!r}")
+    if args.packed is not None and not (Path(args.packed) / "packed.json").is_file():
+        raise CLIError(f"--packed must be a packed copy made by torchsss pack (with a "
+                       f"packed.json); got {args.packed!r}")
     cfg = load_config(args.config)
     report = None
     if not args.no_report:
@@ -71,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     if env_rank() != 0:
         # under torchrun: ranks > 0 take their share of every step and write nothing (no
         # checkpoint, split, report or summary: rank 0 does)
-        fit_dataset(data, out, cfg, resume=args.resume, progress=False)
+        fit_dataset(data, out, cfg, resume=args.resume, progress=False, packed=args.packed)
         return 0
     from torchsss.fit.volume import volume_path
 
@@ -79,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
     with replacing(args.overwrite, out, split_path(out), report, volume_path(out)):
         try:
             with writing(out):
-                res = fit_dataset(data, out, cfg, resume=args.resume, progress=not args.quiet)
+                res = fit_dataset(data, out, cfg, resume=args.resume, progress=not args.quiet,
+                                  packed=args.packed)
         except BaseException as exc:
             if not args.resume and not out.exists():
                 split_path(out).unlink(missing_ok=True)  # a split of no checkpoint

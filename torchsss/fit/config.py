@@ -28,6 +28,7 @@ __all__ = [
     "LossConfig",
     "RegularizationConfig",
     "VolumeConfig",
+    "ImpulsesConfig",
     "PRIORS",
     "FitConfigError",
     "load_config",
@@ -69,7 +70,12 @@ class ModelConfig:
     the fit's time): the global term's vertex-level interpolation cannot follow the steep
     profile within a few mm of the source (on a flat marble plate at 0.5 mm texels it was 2x
     low at 1.5-2 mm with ``k = 7``). ``split_radius_mm = 0`` is ``(k // 2)`` texel pitches;
-    ``far_radius_mm = 0`` keeps every vertex pair beyond the split. ``residuals = false`` gives
+    ``far_radius_mm = 0`` sizes the global pattern from the profile: it stops where
+    the initial material's profile has at most ``far_energy`` (1e-4) of its energy left (marble:
+    51 mm; a smaller object keeps every pair), and shrinks further if that radius would hold
+    more than ``max_pairs`` pairs (the pattern is quadratic in the vertex count; the checkpoint's
+    ``build.pattern`` reports the radius and the energy beyond it); ``far_energy = 0`` keeps
+    every vertex pair. ``residuals = false`` gives
     the physical model (maps and eta only); the per-part switches refine that. ``profile`` is
     the prior's radial profile: ``robin`` (the exact half-space diffusion solution; default),
     ``dipole``, ``better-dipole``. ``init``: ``homogeneous`` (default) first fits the maps as
@@ -97,6 +103,7 @@ class ModelConfig:
     split_radius_mm: float = 0.0
     far_radius_mm: float = 0.0
     max_pairs: int = 20_000_000
+    far_energy: float = 1e-4
     homogeneous: bool = False
     residuals: bool = True
     pair_residual: bool = False
@@ -214,6 +221,34 @@ class VolumeConfig:
     seed: int = 0
 
 
+IMPULSE_LOADS = ("auto", "memory", "stream")
+DECODE_KINDS = ("process", "thread")
+
+
+@dataclass
+class ImpulsesConfig:
+    """How the fit holds the impulses' rows (``[impulses]``; ``torchsss.data.stream``).
+
+    A row is one impulse at the valid texels: ``N * 9`` bytes (float32 response and sigma, bool
+    mask), ``N * 13`` with the simulator's truth. ``load``: ``memory`` reads every row into
+    dense tensors first (as before; fastest when they fit), ``stream`` keeps at most
+    ``memory_mb`` MiB of rows (least recently used out) and reads the others when a batch or an
+    evaluation asks for them, from the EXRs or from a packed copy (``torchsss fit --packed``),
+    ``auto`` (default): ``memory`` when all rows fit in ``memory_mb``, else ``stream``. Under
+    torchrun the bound holds per rank, and each rank reads only its share of every batch.
+    ``decode``: the pool that decodes EXRs, ``process`` (default; OpenEXR's binding holds the
+    GIL while it decodes, so threads decode no faster than one: ``scripts/bench_stream.py``) or
+    ``thread``; ``workers``: its size (0 = the CPUs this process may use, shared among
+    torchrun's local ranks; 1 = decode in the fit's own process). None of these keys changes a
+    result: a fit resumes under other ``[impulses]`` settings.
+    """
+
+    load: str = "auto"
+    memory_mb: float = 4096.0
+    decode: str = "process"
+    workers: int = 0
+
+
 @dataclass
 class FitConfig:
     """Everything a fit depends on; ``FIT.toml`` holds any subset (unknown keys are an error).
@@ -236,6 +271,7 @@ class FitConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     regularization: RegularizationConfig = field(default_factory=RegularizationConfig)
     volume: VolumeConfig = field(default_factory=VolumeConfig)
+    impulses: ImpulsesConfig = field(default_factory=ImpulsesConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -328,6 +364,8 @@ def _validate(cfg: FitConfig, source: str) -> None:
         bad("model.footprint_samples", "be >= 1", m.footprint_samples)
     if m.max_pairs < 0:
         bad("model.max_pairs", "be >= 0", m.max_pairs)
+    if not 0.0 <= m.far_energy < 1.0:
+        bad("model.far_energy", "lie in [0, 1) (0 = every vertex pair)", m.far_energy)
     if o.steps < 0:
         bad("optim.steps", "be >= 0", o.steps)
     if o.batch_size < 1:
@@ -361,6 +399,15 @@ def _validate(cfg: FitConfig, source: str) -> None:
         bad("volume.optimizer", "be one of ['adam', 'sgd']", v.optimizer)
     if v.dtype not in ("float32", "float64"):
         bad("volume.dtype", "be float32 or float64", v.dtype)
+    im = cfg.impulses
+    if im.load not in IMPULSE_LOADS:
+        bad("impulses.load", f"be one of {list(IMPULSE_LOADS)}", im.load)
+    if not (im.memory_mb > 0 and math.isfinite(im.memory_mb)):
+        bad("impulses.memory_mb", "be a finite number > 0 [MiB]", im.memory_mb)
+    if im.decode not in DECODE_KINDS:
+        bad("impulses.decode", f"be one of {list(DECODE_KINDS)}", im.decode)
+    if im.workers < 0:
+        bad("impulses.workers", "be >= 0 (0 = the CPUs available)", im.workers)
     if m.init not in ("homogeneous", "material"):
         bad("model.init", "be one of ['homogeneous', 'material']", m.init)
     if o.init_steps < 0:

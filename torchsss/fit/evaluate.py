@@ -44,27 +44,50 @@ def predict(model: HierarchicalTransfer, data, idx=None, chunk: int = 32):
     return torch.cat(out)
 
 
+def _rows(data, sel, fields) -> dict:
+    """The rows ``sel`` of ``fields``: one read when ``data`` has ``rows`` (a streamed
+    ``ImpulseData`` decodes each row once), else indexing each field."""
+    if hasattr(data, "rows"):
+        return data.rows(sel, fields)
+    return {f: getattr(data, f)[sel] for f in fields}
+
+
 @torch.no_grad()
-def evaluate(model: HierarchicalTransfer, data, idx=None, far_mm: float = 2.0) -> dict:
+def evaluate(model: HierarchicalTransfer, data, idx=None, far_mm: float = 2.0,
+             chunk: int = 32) -> dict:
     """Per-impulse relative L2 errors of ``idx`` (default all): against the observation over
     observed texels, and against the noiseless truth over all valid texels when present; the
     ``_far`` variants count only texels at least ``far_mm`` [mm] from the hit (straight-line
     distance between texel centres), where the far field, not the source's footprint, decides.
+
+    Works through ``idx`` ``chunk`` impulses at a time (predictions, rows and distances of one
+    chunk in memory), so it streams over data that do not fit in memory; each impulse's errors
+    are its own, whatever the chunk.
     """
     idx = list(range(len(data))) if idx is None else list(idx)
     if not idx:
         return {"ids": [], "rel_l2_observed": [], "rel_l2_truth": None,
                 "rel_l2_observed_far": [], "rel_l2_truth_far": None}
-    pred = predict(model, data, idx)
-    sel = torch.as_tensor(idx, dtype=torch.long)
-    obs = relative_l2(pred, data.response[sel], data.mask[sel])
+    has_truth = data.truth is not None
+    fields = ("response", "mask") + (("truth",) if has_truth else ())
     pos = model.local.position.detach().cpu().to(torch.float64)
-    far = torch.cdist(pos[data.texel[sel]], pos) >= far_mm
-    obs_far = relative_l2(pred, data.response[sel], data.mask[sel] & far)
+    obs, obs_far, tru, tru_far = [], [], [], []
+    for a in range(0, len(idx), chunk):
+        sel = torch.as_tensor(idx[a:a + chunk], dtype=torch.long)
+        pred = predict(model, data, sel.tolist(), chunk=chunk)
+        rows = _rows(data, sel, fields)
+        far = torch.cdist(pos[data.texel[sel]], pos) >= far_mm
+        obs.append(relative_l2(pred, rows["response"], rows["mask"]))
+        obs_far.append(relative_l2(pred, rows["response"], rows["mask"] & far))
+        if has_truth:
+            tru.append(relative_l2(pred, rows["truth"]))
+            tru_far.append(relative_l2(pred, rows["truth"], far))
+    sel = torch.as_tensor(idx, dtype=torch.long)
     out = {"ids": [data.ids[i] for i in idx], "channel": data.channel[sel].tolist(),
-           "rel_l2_observed": obs.tolist(), "rel_l2_truth": None,
-           "rel_l2_observed_far": obs_far.tolist(), "rel_l2_truth_far": None, "far_mm": far_mm}
-    if data.truth is not None:
-        out["rel_l2_truth"] = relative_l2(pred, data.truth[sel]).tolist()
-        out["rel_l2_truth_far"] = relative_l2(pred, data.truth[sel], far).tolist()
+           "rel_l2_observed": torch.cat(obs).tolist(), "rel_l2_truth": None,
+           "rel_l2_observed_far": torch.cat(obs_far).tolist(), "rel_l2_truth_far": None,
+           "far_mm": far_mm}
+    if has_truth:
+        out["rel_l2_truth"] = torch.cat(tru).tolist()
+        out["rel_l2_truth_far"] = torch.cat(tru_far).tolist()
     return out

@@ -71,6 +71,12 @@ class ImpulseData:
         sigma: ``(n, N)`` float32 noise std per unit flux [mm^-2].
         mask: ``(n, N)`` bool, observed texels.
         truth: ``(n, N)`` float32 noiseless response per unit flux, or ``None``.
+
+    The four row fields are dense tensors, or (``load_impulses`` with ``[impulses] load =
+    "stream"``) ``torchsss.data.stream.RowField``s of one bounded row store, which index like
+    them (``data.response[idx]`` is a dense ``(len(idx), N)`` tensor) and hold at most the
+    store's bound in memory. Dense rows are checked here (finite response and sigma > 0 at the
+    observed texels); streamed ones as they are read from the EXRs, or when they were packed.
     """
 
     ids: list
@@ -85,6 +91,11 @@ class ImpulseData:
     def __len__(self) -> int:
         return len(self.ids)
 
+    @property
+    def streamed(self) -> bool:
+        """Whether the rows are read on demand (``RowField``s) rather than held as tensors."""
+        return not isinstance(self.response, torch.Tensor)
+
     def __post_init__(self):
         fn = "ImpulseData"
         n = len(self.ids)
@@ -95,12 +106,26 @@ class ImpulseData:
                 raise TorchSSSValueError(f"{fn}(): {name} must have shape ({n},); got "
                                          f"{tuple(getattr(self, name).shape)}")
         shape = tuple(self.response.shape)
-        for name in ("sigma", "mask") + (("truth",) if self.truth is not None else ()):
+        row_fields = ("sigma", "mask") + (("truth",) if self.truth is not None else ())
+        for name in row_fields:
             if tuple(getattr(self, name).shape) != shape:
                 raise TorchSSSValueError(f"{fn}(): {name} must have the shape of response "
                                          f"{shape}; got {tuple(getattr(self, name).shape)}")
         if len(shape) != 2 or shape[0] != n:
             raise TorchSSSValueError(f"{fn}(): response must be ({n}, N); got {shape}")
+        if not bool((self.flux > 0).all()):
+            i = int((~(self.flux > 0)).nonzero()[0])
+            raise TorchSSSValueError(f"{fn}(): flux must be > 0; impulse {self.ids[i]!r} has "
+                                     f"{float(self.flux[i])}")
+        if self.streamed:
+            # one store, one row mapping: data.rows() reads every field of a row at once
+            for name in row_fields:
+                f = getattr(self, name)
+                if isinstance(f, torch.Tensor) or f.store is not self.response.store or (
+                        f.rows is not self.response.rows):
+                    raise TorchSSSValueError(f"{fn}(): {name} must be a field of the same row "
+                                             "store as response (torchsss.data.stream)")
+            return
         m = self.mask
         if not bool(torch.isfinite(self.response[m]).all()):
             i = int(((~torch.isfinite(self.response)) & m).any(1).nonzero()[0])
@@ -111,71 +136,152 @@ class ImpulseData:
             i = int(bad.any(1).nonzero()[0])
             raise TorchSSSValueError(f"{fn}(): sigma must be > 0 at observed texels; impulse "
                                      f"{self.ids[i]!r} has {int(bad[i].sum())} texels without")
-        if not bool((self.flux > 0).all()):
-            i = int((~(self.flux > 0)).nonzero()[0])
-            raise TorchSSSValueError(f"{fn}(): flux must be > 0; impulse {self.ids[i]!r} has "
-                                     f"{float(self.flux[i])}")
+
+    def rows(self, idx, fields=("response", "sigma", "mask")) -> dict:
+        """``{field: (len(idx), N) tensor}`` of the impulses ``idx``: one read of the row
+        store for all ``fields`` when streamed (each row decoded once), else indexing."""
+        if not self.streamed:
+            return {f: getattr(self, f)[idx] for f in fields}
+        rows, _ = self.response.store_rows(idx)
+        return self.response.store.rows(rows, tuple(fields))
+
+    def observed_any(self) -> torch.Tensor:
+        """``(N,)`` bool: the texels observed in at least one impulse (a pack stores it;
+        streamed EXRs are read once, mask by mask, past the cache)."""
+        if not self.streamed:
+            return self.mask.any(0)
+        f = self.mask
+        src = f.store.source
+        if f.rows is None and getattr(src, "observed_any", None) is not None:
+            return src.observed_any.clone()
+        acc = torch.zeros(f.store.width, dtype=torch.bool)
+        keep = None if f.rows is None else torch.zeros(f.store.n, dtype=torch.bool)
+        if keep is not None:
+            keep[f.rows] = True
+        for a, block in f.store.scan("mask"):
+            if keep is not None:
+                block = block[keep[a:a + len(block)]]
+            acc |= block.any(0)
+        return acc
 
     def subset(self, idx) -> ImpulseData:
         idx = torch.as_tensor(idx, dtype=torch.long)
+        if self.streamed:
+            from torchsss.data.stream import RowField
+
+            rows, _ = self.response.store_rows(idx)
+            store = self.response.store
+            fields = [RowField(store, name, rows) for name in ("response", "sigma", "mask")]
+            truth = None if self.truth is None else RowField(store, "truth", rows)
+        else:
+            fields = [self.response[idx], self.sigma[idx], self.mask[idx]]
+            truth = None if self.truth is None else self.truth[idx]
         return ImpulseData(
             [self.ids[i] for i in idx.tolist()], self.texel[idx], self.channel[idx],
-            self.flux[idx], self.response[idx], self.sigma[idx], self.mask[idx],
-            None if self.truth is None else self.truth[idx],
+            self.flux[idx], *fields, truth,
         )
 
 
-def load_impulses(dataset, valid_index: torch.Tensor, *, progress: bool = False) -> ImpulseData:
-    """Read every impulse of an ``ImpulseDataset`` into valid-texel space, per unit flux.
-
-    Raises ``TorchSSSValueError`` naming the impulse if a hit lies outside the atlas mask, the
-    channel is out of range or a map has the wrong size.
-    """
+def _impulse_meta(dataset, valid_index: torch.Tensor) -> tuple:
+    """ids, texel, channel, flux of a dataset's kept impulses, from its manifest entries (no
+    file is read), with the checks ``load_impulses`` promises."""
     fn = "load_impulses"
     H, W = (int(s) for s in dataset.texture_size)
     C = len(dataset.wavelengths_nm)
     N = valid_index.numel()
     lookup = torch.full((H * W,), -1, dtype=torch.long)
     lookup[valid_index] = torch.arange(N)
-    n = len(dataset)
+    entries = list(dataset.entries)
+    n = len(entries)
     ids, texel, channel, flux = [], torch.empty(n, dtype=torch.long), torch.empty(
         n, dtype=torch.long), torch.empty(n, dtype=torch.float64)
-    response = torch.empty(n, N, dtype=torch.float32)
-    sigma = torch.empty(n, N, dtype=torch.float32)
-    mask = torch.empty(n, N, dtype=torch.bool)
-    truth = None
-    it = range(n)
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(it, desc="reading impulses", file=sys.stderr, leave=False)
-    for i in it:
-        item = dataset[i]
-        iid = str(item["id"])
+    for i, e in enumerate(entries):
+        iid = str(e["id"])
         ids.append(iid)
-        r, c = (int(v) for v in item["hit_texel"])
+        r, c = (int(v) for v in e["hit_texel"])
         if not (0 <= r < H and 0 <= c < W) or int(lookup[r * W + c]) < 0:
             raise TorchSSSValueError(f"{fn}(): impulse {iid!r}: hit_texel must be a valid atlas "
                                      f"texel; got [{r}, {c}]")
-        ch = int(item["channel"])
+        ch = int(e["channel"])
         if not 0 <= ch < C:
             raise TorchSSSValueError(f"{fn}(): impulse {iid!r}: channel must lie in [0, {C - 1}]"
                                      f"; got {ch}")
-        f = float(item["flux"])
+        f = float(e["flux"])
         if not f > 0:
             raise TorchSSSValueError(f"{fn}(): impulse {iid!r}: flux must be > 0; got {f}")
-        for key in ("response", "mask", "sigma"):
-            if tuple(item[key].shape) != (H, W):
-                raise TorchSSSValueError(f"{fn}(): impulse {iid!r}: {key} must be ({H}, {W}); "
-                                         f"got {tuple(item[key].shape)}")
         texel[i], channel[i], flux[i] = int(lookup[r * W + c]), ch, f
-        response[i] = item["response"].reshape(-1)[valid_index].float() / f
-        sigma[i] = item["sigma"].reshape(-1)[valid_index].float() / f
-        mask[i] = item["mask"].reshape(-1)[valid_index].bool()
-        if item.get("truth") is not None:
-            if truth is None:
-                truth = torch.zeros(n, N, dtype=torch.float32)
-            truth[i] = item["truth"].reshape(-1)[valid_index].float() / f
+    return ids, texel, channel, flux
+
+
+def load_impulses(dataset, valid_index: torch.Tensor, *, progress: bool = False,
+                  config=None, packed=None, manifest_sha256: str | None = None
+                  ) -> ImpulseData:
+    """The impulses of an ``ImpulseDataset`` in valid-texel space, per unit flux.
+
+    Args:
+        dataset: the ``ImpulseDataset`` (its kept ``entries`` are the impulses, in order).
+        valid_index: ``(N,)`` the model's valid texels.
+        progress: a progress bar while reading rows into memory.
+        config: ``ImpulsesConfig`` (``[impulses]``; default its defaults): ``memory`` reads
+            every row into dense tensors, ``stream`` gives ``RowField``s over a row store of at
+            most ``memory_mb`` MiB, ``auto`` the first when the rows fit in ``memory_mb``.
+        packed: a pack of ``dataset`` (``torchsss pack``) to read the rows from instead of its
+            EXR files (checked: ``torchsss.data.packed.open_packed``).
+        manifest_sha256: the dataset manifest's hash when the caller has it (saves a read).
+
+    Raises ``TorchSSSValueError`` naming the impulse if a hit lies outside the atlas mask, the
+    channel is out of range or a map has the wrong size (``PackError`` for a bad pack).
+    """
+    import numpy as np
+
+    from torchsss.data.stream import ExrRows, RowField, RowStore, row_nbytes
+    from torchsss.fit.config import ImpulsesConfig
+
+    cfg = config if config is not None else ImpulsesConfig()
+    valid_index = torch.as_tensor(valid_index).cpu()
+    ids, texel, channel, flux = _impulse_meta(dataset, valid_index)
+    n, N = len(ids), valid_index.numel()
+    if packed is not None:
+        from torchsss.data.packed import open_packed
+
+        source = open_packed(packed, dataset, valid_index, manifest_sha256=manifest_sha256)
+    else:
+        # below 256 impulses decoding takes seconds: no pool to start
+        workers = 1 if (n < 256 and cfg.load != "stream") else cfg.workers
+        source = ExrRows(dataset, valid_index, kind=cfg.decode, workers=workers,
+                         label="load_impulses")
+    per_row = row_nbytes(N, "truth" in source.fields)
+    budget = cfg.memory_mb * 2**20
+    stream = cfg.load == "stream" or (cfg.load == "auto" and n * per_row > budget)
+    if stream:
+        store = RowStore(source, int(budget // per_row))
+        fields = [RowField(store, name) for name in ("response", "sigma", "mask")]
+        truth = RowField(store, "truth") if "truth" in source.fields else None
+        return ImpulseData(ids, texel, channel, flux, *fields, truth)
+    response = torch.empty(n, N, dtype=torch.float32)
+    sigma = torch.empty(n, N, dtype=torch.float32)
+    mask = torch.empty(n, N, dtype=torch.bool)
+    # truth when every impulse has it (a truth for only some counts as absent, as it always did)
+    truth = torch.empty(n, N, dtype=torch.float32) if "truth" in source.fields else None
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, desc="reading impulses", file=sys.stderr, leave=False)
+    try:
+        for a in range(0, n, 64):
+            rows = np.arange(a, min(n, a + 64), dtype=np.int64)
+            block = source.read(rows)
+            for name, dst in (("response", response), ("sigma", sigma), ("mask", mask),
+                              ("truth", truth)):
+                if dst is not None:
+                    dst[a:a + len(rows)] = block[name]
+            if bar is not None:
+                bar.update(len(rows))
+    finally:
+        if bar is not None:
+            bar.close()
+        source.close()
     if truth is not None and len(ids) and not bool(truth.abs().sum(1).gt(0).all()):
         truth = None  # truth present for only some impulses: treat as absent
     return ImpulseData(ids, texel, channel, flux, response, sigma, mask, truth)
@@ -264,6 +370,7 @@ def build_model(atlas, config: FitConfig, channels: int) -> tuple[HierarchicalTr
         radial_knots=m.radial_knots if m.residuals else 0,
         footprint_samples=m.footprint_samples,
         max_pairs=m.max_pairs or None,
+        far_energy=m.far_energy or None,
         profile=m.profile,
         handoff=m.handoff,
     )
@@ -378,9 +485,11 @@ def _sharded_data_loss(model, data: ImpulseData, sel: torch.Tensor, cfg: FitConf
     mine = ranks.shard(sel)
     if mine.numel() == 0:
         return None
+    # this rank's rows only (a streamed store reads them now: one read for the three fields)
+    rows = data.rows(mine)
     pred = model.impulse_response(data.texel[mine].to(dev), data.channel[mine].to(dev))
-    dl = data_loss(pred, data.response[mine].to(dev).to(pred.dtype),
-                   data.sigma[mine].to(dev).to(pred.dtype), data.mask[mine].to(dev),
+    dl = data_loss(pred, rows["response"].to(dev).to(pred.dtype),
+                   rows["sigma"].to(dev).to(pred.dtype), rows["mask"].to(dev),
                    cfg.loss.form, cfg.loss.model_error_floor)
     return dl * (mine.numel() / sel.numel()) if ranks.active else dl
 
@@ -627,12 +736,15 @@ def diffusion_start(model: HierarchicalTransfer, dataset, data: ImpulseData, tra
 
 
 def fit_dataset(data_dir, out, config: FitConfig | None = None, *, resume: bool = False,
-                progress: bool = True, callback=None) -> FitResult:
+                progress: bool = True, callback=None, packed=None) -> FitResult:
     """Fit a model to the impulse dataset in ``data_dir``; write ``out`` and the split file.
 
     With ``resume`` the checkpoint ``out`` must exist and come from the same config and data;
-    the fit continues from its step. Returns the ``FitResult`` (with ``data`` and ``dataset``
-    set, so ``write_report(res, res.data, dir, dataset=res.dataset)`` writes the report).
+    the fit continues from its step. ``packed``: a pack of ``data_dir`` (``torchsss pack``) to
+    read the impulse rows from instead of its EXRs; ``config.impulses`` says whether they are
+    held in memory or streamed (``load_impulses``). Returns the ``FitResult`` (with ``data``
+    and ``dataset`` set, so ``write_report(res, res.data, dir, dataset=res.dataset)`` writes
+    the report).
     """
     from torchsss.data.dataset import ImpulseDataset
 
@@ -654,7 +766,12 @@ def fit_dataset(data_dir, out, config: FitConfig | None = None, *, resume: bool 
             raise TorchSSSValueError(f"fit_dataset(): --resume needs the checkpoint {str(out)!r};"
                                      " it does not exist")
         resume_from = read_checkpoint(out)
-        if resume_from.get("config") != cfg.to_dict():
+        # [impulses] says how the rows are held, never what they are: not part of the match
+
+        def same(d):
+            return {k: v for k, v in (d or {}).items() if k != "impulses"}
+
+        if same(resume_from.get("config")) != same(cfg.to_dict()):
             raise TorchSSSValueError(f"fit_dataset(): the config must equal the one {str(out)!r} "
                                      "was started with to resume it")
         if resume_from.get("data", {}).get("manifest_sha256") != data_info["manifest_sha256"]:
@@ -665,8 +782,13 @@ def fit_dataset(data_dir, out, config: FitConfig | None = None, *, resume: bool 
                                  "continue it or remove it")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    if packed is not None:  # a bad pack fails before the model build (minutes at DISCO size)
+        from torchsss.data.packed import open_packed
+
+        open_packed(packed, ds, ds.atlas.valid_index, manifest_sha256=data_info["manifest_sha256"])
     model, build = build_model(ds.atlas, cfg, len(ds.wavelengths_nm))
-    data = load_impulses(ds, model.valid_index, progress=progress)
+    data = load_impulses(ds, model.valid_index, progress=progress, config=cfg.impulses,
+                         packed=packed, manifest_sha256=data_info["manifest_sha256"])
     train, hold = make_split(data, cfg.holdout_fraction, cfg.seed)
     sp = split_path(out)
     split_doc = {"format": SPLIT_FORMAT, "version": 1, "seed": cfg.seed,

@@ -160,7 +160,10 @@ class _LaplacianQuadratic(torch.autograd.Function):
         Lx = [torch.sparse.mm(L, x[c]) for c in chans]  # x[c]: (N, K), contiguous
         ctx.chans, ctx.shape = chans, x.shape
         ctx.save_for_backward(*Lx)
-        return sum((x[c] * y).sum() for c, y in zip(chans, Lx, strict=True))
+        # x_c . (L x_c) as one dot product (no (N, K) temporary: 0.46 GB per channel at DISCO
+        # size, 1e6 texels x 121 slots)
+        return sum(torch.dot(x[c].reshape(-1), y.reshape(-1)) for c, y in zip(chans, Lx,
+                                                                             strict=True))
 
     @staticmethod
     def backward(ctx, grad):

@@ -180,7 +180,9 @@ def write_report(result, data, out_dir, dataset=None, max_hits: int = 3) -> dict
                 "rel_l2_observed": ev["rel_l2_observed"][k],
                 "rel_l2_truth": None if ev["rel_l2_truth"] is None else ev["rel_l2_truth"][k],
             })
-    observed_any = data.mask.any(0)
+    # (N,) observed in any impulse; a streamed ImpulseData gets it from its pack, or reads the
+    # masks once
+    observed_any = data.observed_any() if hasattr(data, "observed_any") else data.mask.any(0)
     if truth is not None:
         doc["maps"] = {"all_valid_texels": map_correlations(model, truth),
                        "observed_texels": map_correlations(model, truth, observed_any.cpu())}
