@@ -76,7 +76,10 @@ class ModelConfig:
     more than ``max_pairs`` pairs (the pattern is quadratic in the vertex count; the checkpoint's
     ``build.pattern`` reports the radius and the energy beyond it); ``far_energy = 0`` keeps
     every vertex pair. ``residuals = false`` gives
-    the physical model (maps and eta only); the per-part switches refine that. ``profile`` is
+    the physical model (maps and eta only); the per-part switches refine that
+    (``texel_residual``, per texel pair, is off by default: only a hit at that texel trains its
+    entries, it did not lower the held-out error on the veined plate or the demo, and at DISCO
+    size it is 96 % of the parameters and 4.5x the step time). ``profile`` is
     the prior's radial profile: ``robin`` (the exact half-space diffusion solution; default),
     ``dipole``, ``better-dipole``. ``init``: ``homogeneous`` (default) first fits the maps as
     one material for ``optim.init_steps`` steps (``fit.homogeneous_start``), so the fit starts
@@ -108,7 +111,7 @@ class ModelConfig:
     residuals: bool = True
     pair_residual: bool = False
     vertex_residual: bool = True
-    texel_residual: bool = True
+    texel_residual: bool = False
     texel_factor: bool = False
     modulation: bool = True
     radial_knots: int = 24
