@@ -34,7 +34,7 @@ def register(subparsers) -> None:
                         "the bytes, sigma scaled per row into float16 (relative error <= "
                         "2^-11; the largest at an observed texel is measured and printed)")
     p.add_argument("--decode", choices=["process", "thread"], default="process",
-                   help="EXR decode pool (default process: OpenEXR holds the GIL)")
+                   help="EXR decode pool (default process: threads do not scale on small EXRs)")
     p.add_argument("--workers", type=int, default=0, metavar="N",
                    help="decode workers (default 0: the CPUs available)")
     add_overwrite(p)

@@ -16,9 +16,12 @@ threads), ``torchsss.data.packed.PackedRows`` copies them out of a packed, memor
 ``(len(idx), N)`` tensor, ``field[i]`` one ``(N,)`` row, ``field.shape == (n, N)``; so code
 written for dense ``data.response[idx]`` runs unchanged on rows that are never all in memory.
 
-Why processes by default: OpenEXR's Python binding holds the GIL while it decodes (two threads
-decoding took one core's CPU time per wall second, measured here), so threads decode no faster
-than one; processes do (``scripts/bench_stream.py`` measures both).
+Why processes by default: how well threads decode in parallel depends on the image. For small
+EXRs the binding's per-file work under the GIL dominates (64 x 64 texels: 2 threads 669
+impulses/s, below 1 thread's 793, while 2 processes reach 1,278); for large ones the
+decompression runs in parallel (256 x 256: 2 threads 254/s, 2 processes 231/s, 1 worker 150/s).
+Processes are never much behind and scale on small files too (``scripts/bench_stream.py``
+measures both).
 
 Imports numpy, torch, ``torchsss.io`` and ``torchsss.data.dataset``; never a later stage.
 """

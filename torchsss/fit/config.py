@@ -239,8 +239,9 @@ class ImpulsesConfig:
     evaluation asks for them, from the EXRs or from a packed copy (``torchsss fit --packed``),
     ``auto`` (default): ``memory`` when all rows fit in ``memory_mb``, else ``stream``. Under
     torchrun the bound holds per rank, and each rank reads only its share of every batch.
-    ``decode``: the pool that decodes EXRs, ``process`` (default; OpenEXR's binding holds the
-    GIL while it decodes, so threads decode no faster than one: ``scripts/bench_stream.py``) or
+    ``decode``: the pool that decodes EXRs, ``process`` (default; on small EXRs threads do not
+    scale, the binding's per-file work holding the GIL: 64 x 64 texels, 2 threads 669/s, 2
+    processes 1,278/s; on 256 x 256 both reach about 240/s: ``scripts/bench_stream.py``) or
     ``thread``; ``workers``: its size (0 = the CPUs this process may use, shared among
     torchrun's local ranks; 1 = decode in the fit's own process). None of these keys changes a
     result: a fit resumes under other ``[impulses]`` settings.
