@@ -84,8 +84,11 @@ def main(argv=None) -> int:
             return float((x - y).abs().max() / y.abs().max().clamp(min=1e-300))
 
         loss_rel = rel(b["history"]["loss"], a["history"]["loss"])
-        param_rel = max(rel(b["model"][k], t) for k, t in a["model"].items()
-                        if t.is_floating_point())
+        by_key = {k: rel(b["model"][k], t) for k, t in a["model"].items()
+                  if t.is_floating_point()}
+        param_rel = max(by_key.values())
+        worst_keys = dict(sorted(by_key.items(), key=lambda kv: -kv[1])[:3])
+        selected = [x["history"].get("selected_step") for x in (a, b)]
     steps_total = args.steps + args.steps // 2
     out = {
         "data": str(root), "steps": args.steps, "init_steps": args.steps // 2,
@@ -98,6 +101,7 @@ def main(argv=None) -> int:
         "steps_per_s_one": steps_total / one["seconds"],
         "steps_per_s_n": steps_total / many["seconds"],
         "loss_history_max_rel_diff": loss_rel, "parameters_max_rel_diff": param_rel,
+        "parameters_worst_keys": worst_keys, "selected_step_one_n": selected,
     }
     out["target_1p6x"] = out["speedup_fit"] >= 1.6
     if args.json:
