@@ -356,6 +356,20 @@ def _check_files(tmpdir: Path, name: str, external: bool) -> None:
     onnx.checker.check_model(str(tmpdir / name))
 
 
+def _release_memory() -> None:
+    """Collect garbage and hand freed heap pages back to the system (glibc ``malloc_trim``):
+    after a multi-GB protobuf is dropped its pages otherwise stay in this process's RSS and add
+    to the next phase's peak. A no-op where glibc is absent."""
+    import ctypes
+    import gc
+
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # pragma: no cover - not glibc
+        pass
+
+
 def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor | None = None,
                 texture_size=None, channels: int | None = None, wavelengths_nm=None,
                 mesh=None, atlas=None, mask=None, eta: float | None = None,
@@ -464,6 +478,8 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
     if fold is None or frozen is not None:
         fold = frozen is None  # a frozen graph has nothing to fold
     graph_model = m if frozen is None else frozen
+    is_frozen = frozen is not None
+    del frozen  # graph_model holds it until the graph is on disk
     # a batch of 2: with a batch-1 example torch.export may specialize the batch axis to 1
     x = (example_input.detach().float()[:1].expand(2, -1, -1, -1).clone()
          if example_input is not None
@@ -480,8 +496,12 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
         if not external and tmp_data.exists():  # the exporter's own size rule went external
             external = True
         _check_files(tmpdir, out.name, external)
+        if is_frozen:
+            # the graph is on disk: the frozen buffers (5 GB at DISCO size) are not needed
+            # again, the reference below is the live model
+            graph_model = None
         n_int32 = 0
-        if frozen is not None:
+        if is_frozen:
             proto, n_int32 = narrow_indices(_load_proto(tmp_onnx))
             proto, n_bypass = bypass_batch_expand(proto)
             if n_int32 or n_bypass:
@@ -494,10 +514,12 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
             if n_folded:
                 _save_proto(proto, tmp_onnx, external)
                 _check_files(tmpdir, out.name, external)
+            del proto
+        _release_memory()  # the protos' pages back to the system before the parity check
         t1 = time.perf_counter()
 
-        # parity: the same inputs through eager torch and onnxruntime
-        sess = ort_session(tmp_onnx, threads)
+        # parity: the same inputs through eager torch, then onnxruntime (the reference first,
+        # so that its temporaries and the session's copy of the weights are never held at once)
         inputs = {"example": x[:1], **parity_inputs((C, H, W), mask=mask, n_random=n_random,
                                                 n_impulses=n_impulses, seed=seed + 1)}
         per = {}
@@ -505,7 +527,7 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
         with torch.no_grad():
             # the reference is the model as given; a frozen one's live forward re-derives
             # every weight per call and is batch-independent, so it runs once on all inputs
-            groups = ([torch.cat(list(inputs.values()))] if frozen is not None
+            groups = ([torch.cat(list(inputs.values()))] if is_frozen
                       else list(inputs.values()))
             refs = []
             for grp in groups:
@@ -515,8 +537,15 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
                                       f"{tuple(grp.shape)}; got {tuple(r.shape)}")
                 refs.append(r)
             refs = torch.cat(refs).split([int(v.shape[0]) for v in inputs.values()])
+            del groups
+            _release_memory()
+            sess = ort_session(tmp_onnx, threads)
             for (name, inp), ref in zip(inputs.items(), refs, strict=True):
-                got = run_onnx(sess, inp)
+                # a model past protobuf's limit runs one row at a time: onnxruntime's arena
+                # keeps the largest batch's intermediates ((B, C, N, k^2) gathers: 1.5 GB per
+                # row at 1e6 texels); a smaller model checks the dynamic batch axis as well
+                got = (np.concatenate([run_onnx(sess, inp[i:i + 1]) for i in range(inp.shape[0])])
+                       if external else run_onnx(sess, inp))
                 e_max, e_l2 = relative_error(got, ref)
                 per[name] = {"batch": int(inp.shape[0]), "max_rel_err": e_max,
                              "rel_l2_err": e_l2}
@@ -563,7 +592,7 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
             "opset": opset,
             "exporter": exporter,
             "folded_nodes": n_folded,
-            "frozen": frozen is not None,
+            "frozen": is_frozen,
             "int32_index_buffers": n_int32,
             "parity": {
                 "max_rel_err": worst,
