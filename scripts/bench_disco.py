@@ -31,30 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-
-def rss_mb() -> tuple[float, float]:
-    """(current, peak) resident set size [MiB] of this process."""
-    cur = peak = float("nan")
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                cur = int(line.split()[1]) / 1024
-            elif line.startswith("VmHWM:"):
-                peak = int(line.split()[1]) / 1024
-    return cur, peak
-
-
-def reset_peak() -> None:
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-    except OSError:
-        pass
-
-
-def mib(ts) -> float:
-    return sum(t.numel() * t.element_size() for t in ts) / 2**20
+from _memory import reset_peak, rss_mb, tensor_mb
 
 
 def state_breakdown(model) -> dict:
@@ -69,10 +46,10 @@ def state_breakdown(model) -> dict:
         parts: dict = {}
         for n, t in d.items():
             parts.setdefault(n.split(".")[0], []).append(t)
-        out[kind] = {k: round(mib(v), 1) for k, v in sorted(parts.items())}
-        out[kind]["total"] = round(mib(list(d.values())), 1)
+        out[kind] = {k: round(tensor_mb(v), 1) for k, v in sorted(parts.items())}
+        out[kind]["total"] = round(tensor_mb(list(d.values())), 1)
     out["adam state (2 x parameters)"] = round(2 * out["parameters"]["total"], 1)
-    big = sorted(((mib([t]), n) for n, t in list(params.items()) + list(persistent.items())
+    big = sorted(((tensor_mb([t]), n) for n, t in list(params.items()) + list(persistent.items())
                   + list(derived.items())), reverse=True)[:8]
     out["largest tensors"] = {n: round(m, 1) for m, n in big}
     return out

@@ -20,29 +20,7 @@ import time
 
 import numpy as np
 import torch
-
-
-def rss_mb() -> tuple[float, float]:
-    cur = peak = float("nan")
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                cur = int(line.split()[1]) / 1024
-            elif line.startswith("VmHWM:"):
-                peak = int(line.split()[1]) / 1024
-    return cur, peak
-
-
-def reset_peak() -> None:
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-    except OSError:
-        pass
-
-
-def tensor_mb(ts) -> float:
-    return sum(t.numel() * t.element_size() for t in ts) / 2**20
+from _memory import reset_peak, rss_mb, tensor_mb
 
 
 def main(argv=None) -> int:
