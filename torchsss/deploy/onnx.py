@@ -496,12 +496,11 @@ def export_onnx(model: torch.nn.Module, out_path, *, example_input: torch.Tensor
         if not external and tmp_data.exists():  # the exporter's own size rule went external
             external = True
         _check_files(tmpdir, out.name, external)
+        n_int32 = 0
         if is_frozen:
             # the graph is on disk: the frozen buffers (5 GB at DISCO size) are not needed
             # again, the reference below is the live model
             graph_model = None
-        n_int32 = 0
-        if is_frozen:
             proto, n_int32 = narrow_indices(_load_proto(tmp_onnx))
             proto, n_bypass = bypass_batch_expand(proto)
             if n_int32 or n_bypass:
