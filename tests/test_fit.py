@@ -138,6 +138,67 @@ class TestLoss:
         pp = p.clone().requires_grad_(True)
         assert torch.autograd.gradcheck(lambda q: energy_loss(q, y, s1, m), (pp,))
 
+    def test_robust_energy_loss_is_the_cauchy_form(self):
+        """``robust_scale = s``: the mean over impulses of ``s^2 log(1 + L_i / s^2)`` (against a
+        loop over impulses with the plain per-impulse ``L_i``), its gradient the plain one times
+        ``1 / (1 + L_i / s^2)``, a float64 gradcheck, and the plain form for ``s = 0``."""
+        from torchsss.fit.objective import data_loss, energy_loss
+
+        g = torch.Generator().manual_seed(3)
+        y = torch.rand(4, 6, dtype=torch.float64, generator=g) + 0.1
+        p = y * (1 + torch.tensor([0.02, 0.05, 0.3, 1.0], dtype=torch.float64)[:, None])
+        s, m = torch.full_like(y, 1e-3), torch.ones_like(y, dtype=torch.bool)
+        sc = 0.05
+        per = [float(energy_loss(p[i:i + 1], y[i:i + 1], s[i:i + 1], m[i:i + 1]))
+               for i in range(4)]
+        want = sum(sc**2 * math.log1p(L / sc**2) for L in per) / 4
+        assert float(energy_loss(p, y, s, m, sc)) == pytest.approx(want, rel=1e-12)
+        assert float(data_loss(p, y, s, m, "energy", 0.1, sc)) == pytest.approx(want, rel=1e-12)
+        assert float(energy_loss(p, y, s, m, 0.0)) == pytest.approx(sum(per) / 4, rel=1e-12)
+        # the gradient of each impulse: the plain one down-weighted by 1 / (1 + L_i / s^2)
+        for i in range(4):
+            q = p[i:i + 1].clone().requires_grad_(True)
+            energy_loss(q, y[i:i + 1], s[i:i + 1], m[i:i + 1], sc).backward()
+            q0 = p[i:i + 1].clone().requires_grad_(True)
+            energy_loss(q0, y[i:i + 1], s[i:i + 1], m[i:i + 1]).backward()
+            torch.testing.assert_close(q.grad, q0.grad / (1 + per[i] / sc**2), rtol=1e-10,
+                                       atol=0.0)
+        pp = p.clone().requires_grad_(True)
+        assert torch.autograd.gradcheck(lambda q: energy_loss(q, y, s, m, sc), (pp,))
+
+    def test_robust_loss_resists_impulses_the_model_cannot_describe(self):
+        """One gain fitted to 12 impulses of which 3 are off by 2x (hits an edge or a bad frame
+        makes unlike the rest): the plain energy loss lands between the two (its minimizer, in
+        closed form, is pulled 7.7 % away), the robust one within 0.5 % of the 9 that agree."""
+        from torchsss.fit.objective import energy_loss
+
+        g = torch.Generator().manual_seed(0)
+        base = torch.rand(12, 40, dtype=torch.float64, generator=g) + 0.05
+        y = base.clone()
+        y[:3] *= 2.0
+        s, m = torch.zeros_like(y), torch.ones_like(y, dtype=torch.bool)
+
+        def best_gain(scale):
+            a = torch.zeros((), dtype=torch.float64, requires_grad=True)  # log gain
+            opt = torch.optim.LBFGS([a], max_iter=200, tolerance_grad=1e-14,
+                                    tolerance_change=1e-16, line_search_fn="strong_wolfe")
+
+            def closure():
+                opt.zero_grad()
+                loss = energy_loss(a.exp() * base, y, s, m, scale)
+                loss.backward()
+                return loss
+
+            opt.step(closure)
+            return float(a.exp())
+
+        # the plain minimizer in closed form: sum_i <b_i, y_i> / |y_i|^2 over sum_i |b_i|^2/|y_i|^2
+        yy = (y * y).sum(1)
+        plain = float(((base * y).sum(1) / yy).sum() / ((base * base).sum(1) / yy).sum())
+        assert best_gain(0.0) == pytest.approx(plain, rel=1e-8)
+        assert abs(plain - 1.0) > 0.05
+        assert best_gain(0.05) == pytest.approx(1.0, abs=0.005)
+
     def test_row_smoothness_is_the_edge_sum(self):
         """The kernels' smoothness (a sparse Laplacian quadratic form) against a slow loop over
         the edges, and its float64 gradcheck."""
@@ -160,6 +221,11 @@ class TestLoss:
         assert F.load_config(overrides={"loss": {"form": "energy"}}).loss.form == "energy"
         with pytest.raises(F.FitConfigError, match=r"loss.form must be one of"):
             F.load_config(overrides={"loss": {"form": "l1"}})
+        assert F.load_config().loss.robust_scale == 0.05
+        assert F.load_config(overrides={"loss": {"robust_scale": 0}}).loss.robust_scale == 0
+        for bad in (-0.1, float("nan")):
+            with pytest.raises(F.FitConfigError, match=r"loss.robust_scale must be a finite"):
+                F.load_config(overrides={"loss": {"robust_scale": bad}})
 
 
 class TestData:
@@ -238,7 +304,18 @@ class TestFit:
         data = synthetic_data(truth, list(range(0, truth.n_texels, 7)))
         model, _ = F.build_model(plane_atlas(), cfg, 1)
         losses = F.homogeneous_start(model, data, list(range(len(data))), cfg, 60)
-        assert len(losses) == 60 and losses[-1] < 0.2 * losses[0]
+        assert len(losses) == 60 and losses[-1] < losses[0]
+        # the plain energy loss (the metric squared; the default robust form compresses a large
+        # loss logarithmically): at least 5x lower than the preset's
+        from torchsss.fit.objective import energy_loss
+
+        def plain(m):
+            with torch.no_grad():
+                p = m.impulse_response(data.texel, data.channel)
+            return float(energy_loss(p, data.response, data.sigma, data.mask))
+
+        preset, _ = F.build_model(plane_atlas(), cfg, 1)
+        assert plain(model) < 0.2 * plain(preset)
         for m in (model.prior.log_sigma_a, model.prior.log_sigma_s_prime):
             assert float(m.detach().std()) < 1e-6
         with pytest.raises(F.FitConfigError, match="model.init must be one of"):

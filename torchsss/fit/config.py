@@ -165,6 +165,7 @@ class LossConfig:
 
     model_error_floor: float = 0.02
     form: str = "energy"
+    robust_scale: float = 0.05
 
 
 @dataclass
@@ -428,6 +429,8 @@ def _validate(cfg: FitConfig, source: str) -> None:
         bad("loss.form", f"be one of {list(LOSS_FORMS)}", cfg.loss.form)
     if not cfg.loss.model_error_floor > 0:
         bad("loss.model_error_floor", "be > 0", cfg.loss.model_error_floor)
+    if not (math.isfinite(cfg.loss.robust_scale) and cfg.loss.robust_scale >= 0):
+        bad("loss.robust_scale", "be a finite number >= 0", cfg.loss.robust_scale)
     for f in dataclasses.fields(RegularizationConfig):
         v = getattr(cfg.regularization, f.name)
         if isinstance(v, str):

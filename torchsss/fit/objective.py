@@ -46,7 +46,7 @@ def impulse_loss(pred, obs, sigma, mask, model_error_floor: float = 0.02) -> tor
     return per.mean()
 
 
-def energy_loss(pred, obs, sigma, mask) -> torch.Tensor:
+def energy_loss(pred, obs, sigma, mask, robust_scale: float = 0.0) -> torch.Tensor:
     """Mean over impulses of the squared relative L2 error over observed texels, noise-aware:
 
         L_i = sum_m (p_m - y_m)^2 / sum_m (y_m^2 + sigma_m^2)
@@ -54,15 +54,28 @@ def energy_loss(pred, obs, sigma, mask) -> torch.Tensor:
     the held-out metric's own weighting (texels count by their share of the impulse's energy,
     so the 1-2 mm around the hit that carry most of it decide, and a far texel the profile cannot
     follow -- an edge, the far side of a thin plate -- cannot pull the maps). All ``(n, N)``.
+
+    ``robust_scale = s > 0`` takes the Cauchy (Lorentzian) form per impulse,
+
+        rho(L_i) = s^2 log(1 + L_i / s^2),
+
+    whose gradient is the plain one weighted by ``1 / (1 + L_i / s^2)``: an impulse the model
+    cannot describe (a hit on an edge, where no half-space profile holds; an outlier frame) is
+    fitted less the larger its relative error ``sqrt(L_i)`` is against ``s``, instead of pulling
+    the coefficients every other hit agrees on. ``s = 0``: the plain mean.
     """
     m = mask.to(pred.dtype)
     num = (m * (pred - obs) ** 2).sum(1)
     den = (m * (obs * obs + sigma * sigma)).sum(1).clamp(min=torch.finfo(pred.dtype).tiny)
-    return (num / den).mean()
+    L = num / den
+    if robust_scale > 0:
+        s2 = float(robust_scale) ** 2
+        L = s2 * torch.log1p(L / s2)
+    return L.mean()
 
 
 def data_loss(pred, obs, sigma, mask, form: str = "asinh",
-              model_error_floor: float = 0.02) -> torch.Tensor:
+              model_error_floor: float = 0.02, robust_scale: float = 0.0) -> torch.Tensor:
     """The data term of ``loss.form``: ``asinh`` (:func:`impulse_loss`), ``energy``
     (:func:`energy_loss`) or ``both`` (their sum).
 
@@ -71,7 +84,7 @@ def data_loss(pred, obs, sigma, mask, form: str = "asinh",
     prior's held-out error 1.18 scaled against 0.31 unscaled, the homogeneous fit's 0.28)."""
     if form == "asinh":
         return impulse_loss(pred, obs, sigma, mask, model_error_floor)
-    energy = energy_loss(pred, obs, sigma, mask)
+    energy = energy_loss(pred, obs, sigma, mask, robust_scale)
     if form == "energy":
         return energy
     return impulse_loss(pred, obs, sigma, mask, model_error_floor) + energy

@@ -215,6 +215,7 @@ class VolumePrior(nn.Module):
         for c in torch.unique(channel).tolist():
             sel = (channel == c).nonzero()[:, 0]
             ts = texel[sel].numpy()
+            self.precompute_near(ts, np.full(ts.size, c))  # batched: two solves per hit otherwise
             Q = self.sources(c, ts)
             K = self.assemble(c)
             resp = self._readout(K, self.op.solve(K, Q)).T  # (k_c, T)
