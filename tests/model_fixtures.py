@@ -150,7 +150,10 @@ def naive_radial(prior, d, c):
     K = prior.radial_knots
     x = np.log1p(np.asarray(d) / prior.radial_scale_mm)
     knots = np.linspace(0.0, math.log1p(prior.radial_max_mm / prior.radial_scale_mm), K)
-    return np.interp(x, knots, prior.radial[c].detach().numpy())
+    # less the energy offset of radial_energy = "preserve" (tested on its own against the
+    # closed-form total reflectance in test_model_prior)
+    return (np.interp(x, knots, prior.radial[c].detach().numpy())
+            - float(prior.radial_offset()[c].detach()))
 
 
 # The fixture models use the dipole: the naive loops below evaluate the prior's own profile point

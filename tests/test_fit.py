@@ -430,6 +430,24 @@ class TestCheckpoint:
         with torch.no_grad():
             assert torch.equal(loaded(E), model(E))
         assert loaded.split_radius_mm == model.split_radius_mm
+        assert loaded.prior.radial_energy == model.prior.radial_energy == "preserve"
+
+    def test_checkpoints_before_radial_energy_apply_it_freely(self, tmp_path):
+        """A checkpoint whose build has no ``radial_energy`` (written before it existed, when the
+        radial correction was applied as it is) loads with ``"free"``: its predictions stay."""
+        model, path = self._fitted(tmp_path)
+        ck = F.read_checkpoint(path)
+        del ck["build"]["radial_energy"]
+        old = F.model_from_checkpoint(ck)
+        assert old.prior.radial_energy == "free"
+        with torch.no_grad():
+            model.prior.radial.add_(0.2)  # a correction the energy offset would change
+            old.prior.radial.copy_(model.prior.radial)
+            d = torch.linspace(0.0, 5.0, 9)
+            raw = model.prior._radial_raw(d)
+            torch.testing.assert_close(old.prior.radial_log(d), raw)
+            assert not torch.allclose(model.prior.radial_log(d), raw)
+            model.prior.radial.sub_(0.2)
 
     def test_tampered_checkpoint(self, tmp_path):
         _, path = self._fitted(tmp_path)

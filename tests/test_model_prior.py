@@ -81,7 +81,8 @@ class TestPhysicalPrior:
 
     def test_radial_is_piecewise_linear_and_zero_at_init(self):
         p = PhysicalPrior(torch.tensor([0.01]), torch.tensor([1.0]), 1.4, 5, 1.0,
-                          radial_scale_mm=0.5, radial_max_mm=10.0, radial_knots=6).to(DT)
+                          radial_scale_mm=0.5, radial_max_mm=10.0, radial_knots=6,
+                          radial_energy="free").to(DT)
         d = torch.linspace(0, 12, 37, dtype=DT)
         assert torch.equal(p.radial_log(d), torch.zeros(1, 37, dtype=DT))
         with torch.no_grad():
@@ -90,6 +91,63 @@ class TestPhysicalPrior:
         assert np.allclose(p.radial_log(d)[0].detach().numpy(), ref, atol=1e-12)
         ch = torch.zeros(37, dtype=torch.long)
         assert torch.allclose(p.radial_log(d, ch), p.radial_log(d)[0])
+
+    def test_preserved_radial_energy_is_the_closed_form_total(self):
+        """``radial_energy = "preserve"``: whatever the correction, ``int 2 pi r R_d e^g dr``
+        (a 200k-point trapezoid here) stays the dipole's closed-form total diffuse reflectance
+        (Jensen et al. 2001) of the maps' geometric mean, while ``"free"`` changes it; the
+        applied correction differs from the raw one by a constant per channel."""
+        sa, ss, eta = torch.tensor([0.01, 0.05]), torch.tensor([1.0, 2.0]), 1.4
+        g = torch.Generator().manual_seed(4)
+        ps = {e: PhysicalPrior(sa, ss, eta, 3, 1.0, radial_scale_mm=0.5, radial_max_mm=200.0,
+                               radial_knots=12, profile="dipole", radial_energy=e).to(DT)
+              for e in ("preserve", "free")}
+        knots = 0.5 * torch.randn(2, 12, generator=g, dtype=DT)
+        r = torch.linspace(0.0, 200.0, 200_001, dtype=DT)
+        rd_r = dipole.dipole_rd(r, sa.to(DT)[:, None], ss.to(DT)[:, None], eta)
+        alpha = (ss / (sa + ss)).to(DT)
+        closed = dipole.total_diffuse_reflectance(alpha, eta)
+        for e, p in ps.items():
+            with torch.no_grad():
+                p.radial.copy_(knots)
+            f = 2 * math.pi * r * rd_r * p.radial_log(r).exp()
+            total = torch.trapezoid(f.detach(), r, dim=1)
+            if e == "preserve":
+                torch.testing.assert_close(total, closed, rtol=2e-3, atol=0.0)
+            else:
+                assert float((total / closed - 1).abs().min()) > 0.05
+        diff = ps["preserve"].radial_log(r[:50]) - ps["free"].radial_log(r[:50])
+        torch.testing.assert_close(diff, diff[:, :1].expand_as(diff), rtol=0, atol=1e-12)
+        # a texel map: the offset follows the maps' geometric mean
+        pm = PhysicalPrior(torch.tensor([[0.005, 0.02]]), torch.tensor([[1.0, 4.0]]), eta, 2, 1.0,
+                           radial_knots=12, profile="dipole").to(DT)
+        ph = PhysicalPrior(torch.tensor([0.01]), torch.tensor([2.0]), eta, 2, 1.0,
+                           radial_knots=12, profile="dipole").to(DT)
+        with torch.no_grad():
+            pm.radial.copy_(knots[:1])
+            ph.radial.copy_(knots[:1])
+        torch.testing.assert_close(pm.radial_offset(), ph.radial_offset(), rtol=1e-12, atol=0)
+
+    def test_preserved_radial_gradcheck(self):
+        p = PhysicalPrior(torch.tensor([[0.01, 0.03]]), torch.tensor([[1.0, 1.5]]), 1.4, 2, 1.0,
+                          radial_scale_mm=0.5, radial_max_mm=20.0, radial_knots=5,
+                          profile="dipole").to(DT)
+        d = torch.tensor([0.0, 0.3, 2.0, 7.5, 30.0], dtype=DT)
+        ch = torch.zeros(5, dtype=torch.long)
+        with torch.no_grad():
+            p.radial.copy_(0.3 * torch.randn(1, 5, dtype=DT,
+                                             generator=torch.Generator().manual_seed(2)))
+        # gradcheck perturbs its inputs in place: pass the parameters the prior reads
+        assert torch.autograd.gradcheck(lambda k, la: p.radial_log(d, ch),
+                                        (p.radial, p.log_sigma_a))
+        assert torch.autograd.gradcheck(lambda k, ls: p.radial_log(d), (p.radial,
+                                                                        p.log_sigma_s_prime))
+
+    def test_radial_energy_choice(self):
+        with pytest.raises(ValueError, match=r"radial_energy must be one of \['preserve', "
+                                             r"'free'\]; got 'keep'"):
+            PhysicalPrior(torch.tensor([0.1]), torch.tensor([1.0]), 1.3, 5, 1.0,
+                          radial_energy="keep")
 
     @pytest.mark.parametrize("kw, msg", [
         ({"sigma_a": torch.tensor([-0.1])}, r"PhysicalPrior\(\): sigma_a must be > 0"),

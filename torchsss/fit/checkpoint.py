@@ -74,6 +74,7 @@ def build_description(model: HierarchicalTransfer) -> dict:
         "radial_scale_mm": p.radial_scale_mm,
         "radial_max_mm": p.radial_max_mm,
         "radial_knots": p.radial_knots,
+        "radial_energy": p.radial_energy,
         "pair_residual": g.pair_residual is not None,
         "vertex_residual": g.vertex_residual is not None,
         "texel_residual": loc.texel_residual is not None,
@@ -103,6 +104,8 @@ def model_from_checkpoint(ckpt: dict) -> HierarchicalTransfer:
                 float(b["split_radius_mm"]), homogeneous=bool(b["homogeneous"]),
                 radial_scale_mm=float(b["radial_scale_mm"]),
                 radial_max_mm=float(b["radial_max_mm"]), radial_knots=int(b["radial_knots"]),
+                # checkpoints from before the energy-preserving correction applied it freely
+                radial_energy=str(b.get("radial_energy", "free")),
                 profile=str(b["profile"]),
             )
             ts = tuple(int(v) for v in b["texture_size"])

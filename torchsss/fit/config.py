@@ -95,7 +95,10 @@ class ModelConfig:
     pair residuals, the maps from the volume's top layer), then fits the learned corrections on
     top for ``optim.steps`` steps (no homogeneous start). ``handoff``: ``exact`` (default) or
     ``split`` (``build_transfer``): how the global and the local term share the neighbourhood
-    of the split radius.
+    of the split radius. ``radial_energy``: ``preserve`` (default) or ``free``: whether the
+    learned radial correction may change the profile's total energy (``PhysicalPrior``; free, it
+    raised the demo sphere's relight error from 0.150 to 0.178 while it lowered the impulses'
+    0.2565 -> 0.2402; preserving, relight 0.151 and impulses 0.2421).
     """
 
     material: str = "marble"
@@ -117,6 +120,7 @@ class ModelConfig:
     radial_knots: int = 24
     footprint_samples: int = 4
     profile: str = "robin"
+    radial_energy: str = "preserve"
     learn_eta: bool = True
     init: str = "homogeneous"
     prior: str = "local"
@@ -382,6 +386,8 @@ def _validate(cfg: FitConfig, source: str) -> None:
         bad("optim.lr_final_fraction", "lie in (0, 1]", o.lr_final_fraction)
     if m.handoff not in ("split", "exact"):
         bad("model.handoff", "be one of ['split', 'exact']", m.handoff)
+    if m.radial_energy not in ("preserve", "free"):
+        bad("model.radial_energy", "be one of ['preserve', 'free']", m.radial_energy)
     if m.prior not in PRIORS:
         bad("model.prior", f"be one of {list(PRIORS)}", m.prior)
     if m.voxel_mm < 0 or not math.isfinite(m.voxel_mm):

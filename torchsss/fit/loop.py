@@ -373,6 +373,7 @@ def build_model(atlas, config: FitConfig, channels: int) -> tuple[HierarchicalTr
         far_energy=m.far_energy or None,
         profile=m.profile,
         handoff=m.handoff,
+        radial_energy=m.radial_energy,
     )
     if not m.learn_eta:
         model.prior.log_eta_minus_1.requires_grad_(False)

@@ -98,6 +98,7 @@ def build_transfer(
     footprint_samples: int = 4,
     max_pairs: int | None = None,
     profile: str = "robin",
+    radial_energy: str = "preserve",
     handoff: str = "exact",
     far_energy: float | None = None,
 ) -> HierarchicalTransfer:
@@ -124,6 +125,8 @@ def build_transfer(
         max_pairs: raise if the pattern within an explicit ``far_radius_mm`` (or every pair,
             without ``far_energy``) would hold more pairs.
         profile: the prior's radial profile (``torchsss.physics.profiles.PROFILES``).
+        radial_energy: ``preserve`` (default) or ``free``: may the radial correction change the
+            profile's total energy (``PhysicalPrior``).
         handoff: ``exact`` (default): the global pattern holds every vertex pair and the local
             kernels give back its share inside their window (``HierarchicalTransfer``); ``split``:
             the pattern drops the pairs within the split radius (the global term is then up to
@@ -179,7 +182,7 @@ def build_transfer(
     prior = PhysicalPrior(
         sigma_a, sigma_s_prime, eta, N, split_radius_mm,
         homogeneous=homogeneous, radial_scale_mm=pitch, radial_max_mm=far_radius_mm,
-        radial_knots=radial_knots, profile=profile,
+        radial_knots=radial_knots, profile=profile, radial_energy=radial_energy,
     )
     glob = GlobalTransfer(
         prior, geo["valid_index"], geo["texture_size"], geo["texel_vertices"],

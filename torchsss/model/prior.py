@@ -2,8 +2,10 @@
 
 - ``PhysicalPrior``: per-texel ``sigma_a`` and ``sigma_s'`` maps [mm^-1] (or one value per channel,
   ``homogeneous=True``), a global ``eta``, all in log space (``eta = 1 + exp(.)``), the radial
-  log-correction ``g_c(d)`` shared by the global and the local term, and the near/far split
-  radius [mm] -- the one place it is stored. A ``HierarchicalTransfer`` registers it once
+  log-correction ``g_c(d)`` shared by the global and the local term (by default it moves the
+  profile's energy between radii and never changes its total, the albedo a broad light sees:
+  ``radial_energy = "preserve"``), and the near/far split radius [mm] -- the one place it is
+  stored. A ``HierarchicalTransfer`` registers it once
   (state-dict keys ``prior.*``); its terms hold a plain reference.
   The radial profile ``R_d`` is a choice (``profile``, one of
   :data:`torchsss.physics.profiles.PROFILES`): the exact Robin half-space solution by default
@@ -25,7 +27,11 @@ from torch import nn
 from torchsss._checks import TorchSSSValueError, check_positive
 from torchsss.physics.profiles import PROFILES, profile_rd
 
-__all__ = ["PhysicalPrior", "footprint_rd"]
+__all__ = ["PhysicalPrior", "footprint_rd", "RADIAL_ENERGY"]
+
+# What the radial correction may do to the profile's total energy (``PhysicalPrior``).
+RADIAL_ENERGY = ("preserve", "free")
+_RADIAL_QUADRATURE = 256  # radii of the energy integral, uniform in log1p(r / radial_scale_mm)
 
 
 def _footprint_nodes(n: int, dtype, device):
@@ -87,6 +93,12 @@ class PhysicalPrior(nn.Module):
         radial_scale_mm, radial_max_mm, radial_knots: knots of ``g_c`` uniform in
             ``log1p(d / radial_scale_mm)`` over ``[0, radial_max_mm]``; ``radial_knots=0``
             disables the radial correction.
+        radial_energy: ``"preserve"`` (default): the correction applied is
+            ``g_c(d) - log(int R_d e^g_c 2 pi r dr / int R_d 2 pi r dr)`` over
+            ``[0, radial_max_mm]``, with ``R_d`` the profile of the maps' geometric mean: it
+            reshapes the profile and leaves its total diffuse reflectance to the coefficients
+            (the near field, which the impulses weigh most, cannot then raise or lower the far
+            field and with it what a broad light sees); ``"free"``: ``g_c`` as it is.
     """
 
     def __init__(
@@ -102,6 +114,7 @@ class PhysicalPrior(nn.Module):
         radial_max_mm: float = 100.0,
         radial_knots: int = 24,
         profile: str = "robin",
+        radial_energy: str = "preserve",
     ):
         super().__init__()
         fn = "PhysicalPrior"
@@ -123,6 +136,9 @@ class PhysicalPrior(nn.Module):
             raise TorchSSSValueError(f"{fn}(): split_radius_mm must be > 0; got {split_radius_mm}")
         if radial_knots == 1 or radial_knots < 0:
             raise TorchSSSValueError(f"{fn}(): radial_knots must be 0 or >= 2; got {radial_knots}")
+        if radial_energy not in RADIAL_ENERGY:
+            raise TorchSSSValueError(f"{fn}(): radial_energy must be one of "
+                                     f"{list(RADIAL_ENERGY)}; got {radial_energy!r}")
         self.channels = int(sa.shape[0])
         self.n_texels = int(n_texels)
         self.homogeneous = bool(homogeneous)
@@ -131,6 +147,7 @@ class PhysicalPrior(nn.Module):
         self.radial_max_mm = float(radial_max_mm)
         self.radial_knots = int(radial_knots)
         self.profile = str(profile)
+        self.radial_energy = str(radial_energy)
         width = 1 if homogeneous else self.n_texels
         if sa.dim() == 1:
             sa, ssp = sa[:, None].expand(-1, width), ssp[:, None].expand(-1, width)
@@ -145,6 +162,16 @@ class PhysicalPrior(nn.Module):
             self.radial = nn.Parameter(torch.zeros(self.channels, radial_knots))
         else:
             self.radial = None
+        # the energy integral's radii [mm] and weights 2 pi r dr (trapezoid in r) [mm^2]
+        x = torch.linspace(0.0, math.log1p(self.radial_max_mm / self.radial_scale_mm),
+                           _RADIAL_QUADRATURE, dtype=torch.float64)
+        r = self.radial_scale_mm * torch.expm1(x)
+        dr = torch.zeros_like(r)
+        dr[1:] += 0.5 * (r[1:] - r[:-1])
+        dr[:-1] += 0.5 * (r[1:] - r[:-1])
+        dt = torch.get_default_dtype()
+        self.register_buffer("energy_r", r.to(dt), persistent=False)
+        self.register_buffer("energy_w", (2.0 * math.pi * r * dr).to(dt), persistent=False)
 
     # -- physical values ---------------------------------------------------------------------
     def texel_log_params(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -182,17 +209,26 @@ class PhysicalPrior(nn.Module):
         i0 = torch.clamp(torch.floor(x), max=K - 2.0)
         return i0.long(), x - i0
 
-    def radial_log(self, d: torch.Tensor, channel: torch.Tensor | None = None) -> torch.Tensor:
-        """The shared radial log-correction ``g_c(d)``.
+    def radial_offset(self) -> torch.Tensor:
+        """``(C,)`` the log of the energy factor the raw correction would apply,
 
-        ``d`` any shape [mm]. Without ``channel`` returns ``(C, *d.shape)``; with a long tensor
-        ``channel`` of ``d``'s shape returns ``g_{channel}(d)`` elementwise.
-        """
+            o_c = log( sum_i w_i R_d(r_i) exp(g_c(r_i)) / sum_i w_i R_d(r_i) ),
+
+        ``w_i = 2 pi r_i dr_i`` on ``radial_max_mm``'s quadrature radii, ``R_d`` the profile
+        with each channel's geometric-mean coefficients; zero for ``radial_energy = "free"`` or
+        without a correction. ``radial_log`` subtracts it."""
+        if self.radial is None or self.radial_energy == "free":
+            return self.log_eta_minus_1.new_zeros(self.channels)
+        r, w = self.energy_r, self.energy_w
+        la = self.log_sigma_a.mean(1, keepdim=True)
+        ls = self.log_sigma_s_prime.mean(1, keepdim=True)
+        e = self.rd(r[None, :], la.exp(), ls.exp()) * w  # (C, n): energy per radius
+        g = self._radial_raw(r)
+        return torch.log((e * g.exp()).sum(1) / e.sum(1))
+
+    def _radial_raw(self, d: torch.Tensor, channel: torch.Tensor | None = None) -> torch.Tensor:
+        """``g_c(d)`` interpolated between the knots (no energy offset)."""
         K = self.radial_knots
-        if self.radial is None:
-            if channel is None:
-                return d.new_zeros((self.channels, *d.shape))
-            return d.new_zeros(d.shape)
         i0, f = self._knot_coordinate(d)
         if channel is None:
             flat0, flatf = i0.reshape(-1), f.reshape(-1)
@@ -205,6 +241,25 @@ class PhysicalPrior(nn.Module):
         g1 = rf.index_select(0, flat + 1).reshape(d.shape)
         return g0 + (g1 - g0) * f
 
+    def radial_log(self, d: torch.Tensor, channel: torch.Tensor | None = None) -> torch.Tensor:
+        """The shared radial log-correction applied to the profile, ``g_c(d) - o_c``
+        (``radial_offset``; ``o_c = 0`` with ``radial_energy = "free"``).
+
+        ``d`` any shape [mm]. Without ``channel`` returns ``(C, *d.shape)``; with a long tensor
+        ``channel`` of ``d``'s shape returns the value of ``channel`` elementwise.
+        """
+        if self.radial is None:
+            if channel is None:
+                return d.new_zeros((self.channels, *d.shape))
+            return d.new_zeros(d.shape)
+        g = self._radial_raw(d, channel)
+        if self.radial_energy == "free":
+            return g
+        off = self.radial_offset().to(g.dtype)
+        if channel is None:
+            return g - off.reshape(-1, *([1] * d.dim()))
+        return g - off.index_select(0, channel.reshape(-1)).reshape(d.shape)
+
     def extra_repr(self) -> str:
         sa = self.sigma_a().detach()
         ssp = self.sigma_s_prime().detach()
@@ -214,6 +269,7 @@ class PhysicalPrior(nn.Module):
             f"sigma_a~{[round(v, 5) for v in sa.mean(1).tolist()]} mm^-1, "
             f"sigma_s_prime~{[round(v, 4) for v in ssp.mean(1).tolist()]} mm^-1, "
             f"eta={float(self.eta().detach()):.4f}, split_radius={self.split_radius_mm:g} mm, "
-            f"radial_knots={self.radial_knots}, profile={self.profile}"
+            f"radial_knots={self.radial_knots}, radial_energy={self.radial_energy}, "
+            f"profile={self.profile}"
         )
 
