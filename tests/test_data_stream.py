@@ -168,9 +168,15 @@ def test_a_dead_decode_worker_is_one_error(made):
     root, vi = made
     ds = ImpulseDataset(root / "data")
     ents = ds.entries
+    # this process may hold other children (another test's pool in the same xdist worker):
+    # kill one that this pool started
+    before = {c.pid for c in mp.active_children()}
     pool = DecodePool(ds.root, ds.texture_size, vi.numpy(), kind="process", workers=2)
     assert len(pool.map(ents[:4])) == 4
-    os.kill(mp.active_children()[0].pid, signal.SIGKILL)
+    mine = [c for c in mp.active_children() if c.pid not in before]
+    assert mine, "the pool must have started worker processes"
+    os.kill(mine[0].pid, signal.SIGKILL)
+    mine[0].join(timeout=10)
     with pytest.raises(DecodeError, match=r"DecodePool.map\(\): a decode worker process died"):
         pool.map(ents)
     pool.close()
