@@ -585,6 +585,22 @@ class TestCLI:
         # --resume of a finished run gives the same checkpoint
         assert main([*args, "--resume", "--no-report"]) == 0
         assert F.read_checkpoint(out)["digest"] == ck["digest"]
+        # --resume under another config names what differs, in one line
+        toml.write_text(toml.read_text().replace("steps = 8", "steps = 9")
+                        + "[loss]\nrobust_scale = 0.1\n")
+        assert main([*args, "--resume", "--no-report"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "must equal the one" in err[0]
+        assert "loss.robust_scale: 0.05 -> 0.1" in err[0] and "optim.steps: 8 -> 9" in err[0]
+
+    def test_config_differences(self):
+        from torchsss.fit.loop import config_differences
+
+        a = {"seed": 1, "loss": {"form": "energy"}, "model": {"k": 5}}
+        b = {"seed": 1, "loss": {"form": "energy", "robust_scale": 0.05}, "model": {"k": 7}}
+        assert config_differences(a, b) == ["loss.robust_scale: 'absent' -> 0.05",
+                                            "model.k: 5 -> 7"]
+        assert config_differences(a, a) == []
 
     def test_bad_config_and_data(self, tmp_path, capsys):
         from torchsss.cli import main

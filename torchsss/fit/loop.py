@@ -736,6 +736,20 @@ def diffusion_start(model: HierarchicalTransfer, dataset, data: ImpulseData, tra
                         data_sha=data_sha, log=log)
 
 
+def config_differences(started: dict, now: dict, prefix: str = "") -> list[str]:
+    """``"key: <started> -> <now>"`` for every dotted key whose value differs between two plain
+    config dicts (``"absent"`` where one lacks it: a key a later version added has no value in a
+    checkpoint written before it)."""
+    out = []
+    for k in sorted(set(started) | set(now), key=str):
+        a, b = started.get(k, "absent"), now.get(k, "absent")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += config_differences(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k}: {a!r} -> {b!r}")
+    return out
+
+
 def fit_dataset(data_dir, out, config: FitConfig | None = None, *, resume: bool = False,
                 progress: bool = True, callback=None, packed=None) -> FitResult:
     """Fit a model to the impulse dataset in ``data_dir``; write ``out`` and the split file.
@@ -773,8 +787,10 @@ def fit_dataset(data_dir, out, config: FitConfig | None = None, *, resume: bool 
             return {k: v for k, v in (d or {}).items() if k != "impulses"}
 
         if same(resume_from.get("config")) != same(cfg.to_dict()):
+            diff = config_differences(same(resume_from.get("config")), same(cfg.to_dict()))
+            shown = "; ".join(diff[:4]) + ("; ..." if len(diff) > 4 else "")
             raise TorchSSSValueError(f"fit_dataset(): the config must equal the one {str(out)!r} "
-                                     "was started with to resume it")
+                                     f"was started with to resume it; it differs in {shown}")
         if resume_from.get("data", {}).get("manifest_sha256") != data_info["manifest_sha256"]:
             raise TorchSSSValueError(f"fit_dataset(): {str(out)!r} was fitted on other data "
                                      "(manifest hash differs); cannot resume")
