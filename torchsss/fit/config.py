@@ -362,6 +362,7 @@ def _validate(cfg: FitConfig, source: str) -> None:
             bad(f"model.{k}", "be a list of numbers > 0", vals)
     if m.radial_knots == 1 or m.radial_knots < 0:
         bad("model.radial_knots", "be 0 or >= 2", m.radial_knots)
+    from torchsss.model.prior import RADIAL_ENERGY
     from torchsss.physics.profiles import PROFILES
 
     if cfg.regularization.maps_smoothness_norm not in ("l2", "group-tv"):
@@ -386,8 +387,8 @@ def _validate(cfg: FitConfig, source: str) -> None:
         bad("optim.lr_final_fraction", "lie in (0, 1]", o.lr_final_fraction)
     if m.handoff not in ("split", "exact"):
         bad("model.handoff", "be one of ['split', 'exact']", m.handoff)
-    if m.radial_energy not in ("preserve", "free"):
-        bad("model.radial_energy", "be one of ['preserve', 'free']", m.radial_energy)
+    if m.radial_energy not in RADIAL_ENERGY:
+        bad("model.radial_energy", f"be one of {list(RADIAL_ENERGY)}", m.radial_energy)
     if m.prior not in PRIORS:
         bad("model.prior", f"be one of {list(PRIORS)}", m.prior)
     if m.voxel_mm < 0 or not math.isfinite(m.voxel_mm):
