@@ -281,3 +281,54 @@ def test_events_per_call_relaunch():
                               events_per_call=3)
     assert abs(zscore(r.R_total, exact_reflectance(0.9, 1.0), r.R_total_stderr)) < Z_MAX
     assert r.energy_balance == pytest.approx(1.0, abs=1e-12)
+
+
+WHITE_SIGMA_A = (0.02, 0.1, 0.5)  # albedo 1 / (1 + sigma_a) = 0.980, 0.909, 0.667 at sigma_s = 1
+
+
+@pytest.fixture(scope="module")
+def white():
+    return mc.simulate_halfspace(0.0, 1.0, 0.0, 1.0, 60_000, r_edges=np.linspace(0, 4, 17),
+                                 seed=11, white_sigma_a=WHITE_SIGMA_A, max_path=400.0)
+
+
+class TestWhiteMonteCarlo:
+    """White Monte Carlo (``white_sigma_a``): one run at sigma_a = 0 gives the profiles of a
+    family of absorbing media, each escape weighted by exp(-sigma_a L)."""
+
+    WHITE = WHITE_SIGMA_A
+
+    def test_totals_against_the_h_function(self, white):
+        # matched boundary, isotropic scattering: R_total = 1 - H(1) sqrt(1 - omega), exact;
+        # the cap (400 mean free paths) weighs at most exp(-0.02 * 400) = 3e-4 of a path
+        for k, sa in enumerate(self.WHITE):
+            omega = 1.0 / (1.0 + sa)
+            z = zscore(white.R_white[k], exact_reflectance(omega, 1.0), white.R_white_stderr[k])
+            assert abs(z) < Z_MAX, (sa, white.R_white[k], exact_reflectance(omega, 1.0))
+
+    def test_profiles_against_absorbing_runs(self, white):
+        # the same media run the ordinary way (implicit capture, roulette): bin by bin z-tests
+        for k, sa in enumerate(self.WHITE[1:], start=1):
+            d = mc.simulate_halfspace(sa, 1.0, 0.0, 1.0, 60_000, r_edges=white.r_edges, seed=12,
+                                      compile=False)
+            z = (white.Rd_white[k] - d.Rd) / np.hypot(white.Rd_white_stderr[k], d.Rd_stderr)
+            assert np.abs(z).max() < Z_MAX + 0.5 and np.sqrt(np.mean(z * z)) < 1.6, z
+
+    def test_cap_closes_the_energy_balance(self, white):
+        # sigma_a = 0: nothing is absorbed; the photons the cap dropped are the roulette loss
+        assert white.absorbed == 0.0
+        assert white.roulette < 0.0
+        assert white.energy_balance == pytest.approx(1.0, abs=1e-12)
+        # the run's own profile is the sigma_a = 0 medium: the white weights only lower it
+        assert np.all(white.Rd_white <= white.Rd[None, :] + 1e-15)
+        assert white.max_path == 400.0 and white.white_sigma_a.tolist() == list(self.WHITE)
+
+    def test_errors(self):
+        with pytest.raises(TorchSSSValueError, match="white_sigma_a must be a non-empty list"):
+            mc.simulate_halfspace(0.0, 1.0, 0.0, 1.0, 100, white_sigma_a=[0.1, -1.0])
+        with pytest.raises(TorchSSSValueError, match="max_path caps a white run"):
+            mc.simulate_halfspace(0.0, 1.0, 0.0, 1.0, 100, max_path=10.0)
+        with pytest.raises(TorchSSSValueError, match="eager stepper only"):
+            mc.simulate_halfspace(0.0, 1.0, 0.0, 1.0, 100, white_sigma_a=[0.1], compile=True)
+        with pytest.raises(TorchSSSValueError, match="max_path must be > 0"):
+            mc.simulate_halfspace(0.0, 1.0, 0.0, 1.0, 100, white_sigma_a=[0.1], max_path=0.0)

@@ -113,6 +113,11 @@ class MCResult:
             top on an ``(x, y)`` grid [mm^-2] (``None`` when no grid was asked for).
         n_events: interactions (absorption + scattering events) simulated.
         seconds: wall time of the run.
+        white_sigma_a, Rd_white, Rd_white_stderr, R_white, R_white_stderr: white Monte Carlo
+            (``None`` unless asked for): ``(K,)`` extra absorption coefficients [mm^-1], and
+            for each the ``(K, B)`` profile and ``(K,)`` top total of the same medium with
+            ``sigma_a + white_sigma_a[k]`` (each escape weighted by ``exp(-white_sigma_a[k] L)``,
+            ``L`` its path length). max_path: the path cap [mm] of that run (``inf``: none).
     """
 
     sigma_a: float
@@ -146,6 +151,12 @@ class MCResult:
     y_edges: np.ndarray | None = None
     exitance: np.ndarray | None = None
     exitance_stderr: np.ndarray | None = None
+    white_sigma_a: np.ndarray | None = None
+    Rd_white: np.ndarray | None = None
+    Rd_white_stderr: np.ndarray | None = None
+    R_white: np.ndarray | None = None
+    R_white_stderr: np.ndarray | None = None
+    max_path: float = math.inf
     extra: dict = field(default_factory=dict)
 
     @property
@@ -469,16 +480,23 @@ def _get_kernel(slab: bool, use_hg: bool, matched: bool, k: int, compiled: bool)
 class _Tally:
     """The float64 per-batch tallies: radial bins (+1 overflow), the optional (x, y) grid (with
     a border of overflow cells) and the scalars 0 R, 1 R_single, 2 T, 3 T_unscattered,
-    4 absorbed, 5 roulette (indexed by the names below)."""
+    4 absorbed, 5 roulette (indexed by the names below); with ``white`` (``(K,)`` absorption
+    coefficients [mm^-1]) also the radial bins and the top total of every escape weighted by
+    ``exp(-white_k L)``, ``L`` its path length in the medium (white Monte Carlo)."""
 
     R, R1, T, T0, ABS, ROUL = range(6)
 
-    def __init__(self, B: int, r_edges, x_edges, y_edges, device):
+    def __init__(self, B: int, r_edges, x_edges, y_edges, device, white=None):
         f64 = torch.float64
         self.B, self.nr = B, len(r_edges) - 1
         self.r_edges = torch.as_tensor(r_edges, dtype=f64, device=device)
         self.r = torch.zeros(B * (self.nr + 1), dtype=f64, device=device)
         self.r1 = torch.zeros(B * (self.nr + 1), dtype=f64, device=device)
+        self.white = None if white is None else torch.as_tensor(white, dtype=f64, device=device)
+        if self.white is not None:
+            self.K = self.white.numel()
+            self.rw = torch.zeros(B * self.K * (self.nr + 1), dtype=f64, device=device)
+            self.sw = torch.zeros(B * self.K, dtype=f64, device=device)
         self.grid = x_edges is not None
         if self.grid:
             self.nx, self.ny = len(x_edges) - 1, len(y_edges) - 1
@@ -489,16 +507,18 @@ class _Tally:
 
     def merge(self, other: _Tally) -> None:
         """Add another run's tallies (same edges) to these."""
-        for name in ("r", "r1", "s") + (("xy",) if self.grid else ()):
+        for name in (("r", "r1", "s") + (("xy",) if self.grid else ())
+                     + (("rw", "sw") if self.white is not None else ())):
             getattr(self, name).add_(getattr(other, name))
 
     def add(self, col: int, b: torch.Tensor, v: torch.Tensor) -> None:
         """Weight ``v`` (per slot or per photon) into scalar ``col`` of batches ``b``."""
         self.s[:, col].index_add_(0, b, v.to(torch.float64))
 
-    def escapes(self, x, y, w, order, top, b) -> None:
+    def escapes(self, x, y, w, order, top, b, L=None) -> None:
         """Escapes at ``(x, y)`` [mm] with weight ``w`` after ``order`` interactions, through the
-        top (``top``) or the bottom, from batches ``b`` (all 1-D, one entry per escape)."""
+        top (``top``) or the bottom, from batches ``b`` (all 1-D, one entry per escape); ``L``
+        their path lengths [mm] (white tallies only)."""
         f64, nr = torch.float64, self.nr
         we = w.to(f64)
         single = order == 1
@@ -515,6 +535,15 @@ class _Tally:
         self.r.index_add_(0, bt * (nr + 1) + ib, wt)
         st = single[top]
         self.r1.index_add_(0, bt[st] * (nr + 1) + ib[st], wt[st])
+        if self.white is not None:
+            # white Monte Carlo: the same escape in a medium with sigma_a + white_k, weight
+            # w exp(-white_k L) (the path is independent of the absorption)
+            K = self.K
+            ww = torch.exp(-self.white[:, None] * L[top].to(f64)[None, :]) * wt[None, :]
+            k = torch.arange(K, device=ww.device)[:, None]
+            self.rw.index_add_(0, ((bt[None, :] * K + k) * (nr + 1) + ib[None, :]).reshape(-1),
+                               ww.reshape(-1))
+            self.sw.index_add_(0, (bt[None, :] * K + k).reshape(-1), ww.reshape(-1))
         if self.grid:
             ix = torch.bucketize(xt, self.x_edges, right=True).clamp_(0, self.nx + 1)
             iy = torch.bucketize(yt, self.y_edges, right=True).clamp_(0, self.ny + 1)
@@ -537,6 +566,8 @@ class _Medium:
     slab: bool
     use_hg: bool
     matched: bool
+    white: bool = False  # carry the path length L (white tallies)
+    max_path: float = math.inf  # [mm]: a photon whose path reaches it is dropped (white runs)
 
 
 def _spin_hg(ux, uy, uz, u_c, u_p, g: float) -> None:
@@ -587,9 +618,10 @@ def _transport_eager(tally: _Tally, left: torch.Tensor, batch: torch.Tensor, md:
     n = left.numel()
     # photon state, one row each: x, y, z [mm], ux, uy, uz, w; every slot launches its first
     # photon now (each quota is >= 1)
-    launch = torch.tensor([[0.0], [0.0], [0.0], [md.ux0], [0.0], [md.uz0], [1.0]], dtype=dtype,
-                          device=dev)
-    P = launch.expand(7, n).clone()
+    # (white runs: an 8th row, the path length L [mm])
+    launch = torch.tensor([[0.0], [0.0], [0.0], [md.ux0], [0.0], [md.uz0], [1.0]]
+                          + ([[0.0]] if md.white else []), dtype=dtype, device=dev)
+    P = launch.expand(launch.shape[0], n).clone()
     order = torch.zeros(n, dtype=torch.int32, device=dev)  # interactions so far
     left = left - 1
     absw = torch.zeros(n, dtype=f64, device=dev)  # weight deposited, per slot
@@ -599,7 +631,7 @@ def _transport_eager(tally: _Tally, left: torch.Tensor, batch: torch.Tensor, md:
     def flush():
         if esc_rec:
             e, o, top, b = (torch.cat(t, dim=-1) for t in zip(*esc_rec, strict=True))
-            tally.escapes(e[0], e[1], e[6], o, top, b)
+            tally.escapes(e[0], e[1], e[6], o, top, b, e[7] if md.white else None)
             esc_rec.clear()
         if roul_rec:
             b, v = (torch.cat(t) for t in zip(*roul_rec, strict=True))
@@ -609,7 +641,7 @@ def _transport_eager(tally: _Tally, left: torch.Tensor, batch: torch.Tensor, md:
     n_alive, n_events, steps, done_reported = n, 0, 0, 0
     while n_alive:
         alive0 = n_alive
-        x, y, z, ux, uy, uz, w = P.unbind(0)
+        x, y, z, ux, uy, uz, w = P[:7].unbind(0)
         U = torch.rand((3, P.shape[1]), generator=gen, dtype=dtype, device=dev)
         u_s, u_c, u_p = U.unbind(0)
         # hop: free path s = -ln(1 - xi) / sigma_t [mm]; a hop past z = 0 (or z = d) is a hit
@@ -625,6 +657,8 @@ def _transport_eager(tally: _Tally, left: torch.Tensor, batch: torch.Tensor, md:
         x.addcmul_(ux, s)
         y.addcmul_(uy, s)
         z.copy_(zn)
+        if md.white:
+            P[7].add_(s)
         # drop: the interaction deposits w (1 - albedo) and keeps w albedo; the deposit is
         # tallied as w - w_new in float64 (exact for float32 state too)
         absw.add_(w)
@@ -663,7 +697,7 @@ def _transport_eager(tally: _Tally, left: torch.Tensor, batch: torch.Tensor, md:
         # inside decides between internal reflection and escape
         ie = ih[:0]
         if nh:
-            xh, yh, zh, uxh, uyh, uzh, wh = Ph.unbind(0)
+            xh, yh, zh, uxh, uyh, uzh, wh = Ph[:7].unbind(0)
             up = uzh < 0
             if md.slab:
                 db = torch.where(up, -zh, md.d - zh).div_(uzh)
@@ -673,6 +707,8 @@ def _transport_eager(tally: _Tally, left: torch.Tensor, batch: torch.Tensor, md:
                 zh.zero_()
             xh.addcmul_(uxh, db)
             yh.addcmul_(uyh, db)
+            if md.white:
+                Ph[7].add_(db)
             if md.matched:
                 esc = torch.ones_like(up)
             else:
@@ -687,6 +723,16 @@ def _transport_eager(tally: _Tally, left: torch.Tensor, batch: torch.Tensor, md:
             zh.masked_fill_(esc, nan)
             P.index_copy_(1, ih, Ph)
             order[ih], absw[ih] = oh, ah
+        if md.white and md.max_path < math.inf:
+            # a white run's cap: a photon alive with L >= max_path is dropped; its weight is
+            # tallied as a roulette loss (the energy balance stays closed)
+            it = ((P[7] >= md.max_path) & (z == z)).nonzero().squeeze(1)
+            if it.numel():
+                wt_ = w[it]
+                roul_rec.append((batch[it], -wt_.to(f64)))
+                w[it] = 0.0
+                z[it] = nan
+                lost = torch.cat((lost, it))
         # relaunch: a slot whose photon died starts its next one (quota left) at the origin
         dead = torch.cat((ie, lost)) if lost.numel() else ie
         if dead.numel():
@@ -827,7 +873,8 @@ def _transport_fused(tally: _Tally, left: torch.Tensor, batch: torch.Tensor, md:
 
 def _simulate(fn, sigma_a, sigma_s, g, eta, thickness, photons, r_edges, theta, xy_edges, seed,
               n_batches, pool_size, device, dtype, roulette_threshold, roulette_chance,
-              progress, max_iterations, compile, events_per_call, workers) -> MCResult:
+              progress, max_iterations, compile, events_per_call, workers, white_sigma_a=None,
+              max_path=None) -> MCResult:
     sigma_a = _num(fn, "sigma_a", sigma_a, lo=0.0)
     sigma_s = _num(fn, "sigma_s", sigma_s, lo=0.0)
     if sigma_a + sigma_s <= 0:
@@ -870,6 +917,21 @@ def _simulate(fn, sigma_a, sigma_s, g, eta, thickness, photons, r_edges, theta, 
         else:
             x_edges_np = y_edges_np = check_edges(fn, "xy_edges", xy_edges)
     device = torch.device(device) if device is not None else torch.device("cpu")
+    white = white_sigma_a is not None
+    if white:
+        white_np = np.asarray(white_sigma_a, dtype=np.float64).reshape(-1)
+        if white_np.size == 0 or not (np.isfinite(white_np).all() and (white_np >= 0).all()):
+            raise TorchSSSValueError(f"{fn}(): white_sigma_a must be a non-empty list of finite "
+                                     f"absorption coefficients >= 0; got {white_sigma_a!r}")
+        if compile is True or events_per_call is not None:
+            raise TorchSSSValueError(f"{fn}(): white_sigma_a runs on the eager stepper only "
+                                     f"(compile=False or 'auto', no events_per_call)")
+        compile = False
+    if max_path is not None:
+        max_path = _num(fn, "max_path", max_path, lo=0.0, lo_open=True)
+        if not white:
+            raise TorchSSSValueError(f"{fn}(): max_path caps a white run; give white_sigma_a too")
+    max_path = math.inf if max_path is None else max_path
 
     t0 = time.perf_counter()
     mu_t = sigma_a + sigma_s
@@ -897,13 +959,14 @@ def _simulate(fn, sigma_a, sigma_s, g, eta, thickness, photons, r_edges, theta, 
     # tallies, float64, per batch
     tally_x = x_edges_np if xy_edges is not None else None
     tally_y = y_edges_np if xy_edges is not None else None
-    tally = _Tally(B, r_edges_np, tally_x, tally_y, device)
+    wt = white_np if white else None
+    tally = _Tally(B, r_edges_np, tally_x, tally_y, device, wt)
     gen = torch.Generator(device=device)
     gen.manual_seed(int(seed))
     md = _Medium(inv_mu_t=1.0 / mu_t, albedo=albedo, g=g, eta=eta,
                  d=thickness if slab else math.inf, ux0=ux0, uz0=uz0,
                  w_th=roulette_threshold, chance=roulette_chance, slab=slab,
-                 use_hg=abs(g) > 1e-6, matched=eta == 1.0)
+                 use_hg=abs(g) > 1e-6, matched=eta == 1.0, white=white, max_path=max_path)
     cache_key = (slab, md.use_hg, md.matched, str(dtype), device.type)
     if compile == "auto":
         compile = auto_compile(photons, cache_key, albedo=albedo, g=g,
@@ -924,7 +987,7 @@ def _simulate(fn, sigma_a, sigma_s, g, eta, thickness, photons, r_edges, theta, 
         n_events = _transport_fused(tally, left, batch, md, dtype, gen, *run, kernel, k, compile)
     else:
         n_events = _run_eager(tally, left, batch, md, dtype, gen, seed, workers, run,
-                              lambda: _Tally(B, r_edges_np, tally_x, tally_y, device))
+                              lambda: _Tally(B, r_edges_np, tally_x, tally_y, device, wt))
     if bar is not None:
         bar.close()
 
@@ -958,6 +1021,13 @@ def _simulate(fn, sigma_a, sigma_s, g, eta, thickness, photons, r_edges, theta, 
         cell = np.diff(x_edges_np)[:, None] * np.diff(y_edges_np)[None, :]
         E, E_se = stats(txy, cell)
         ex = {"x_edges": x_edges_np, "y_edges": y_edges_np, "exitance": E, "exitance_stderr": E_se}
+    if white:
+        K = tally.K
+        trw = tally.rw.view(B, K, nr + 1)[:, :, :nr].cpu().numpy()
+        Rw, Rw_se = stats(trw, area[None, :])
+        Sw, Sw_se = stats(tally.sw.view(B, K).cpu().numpy())
+        ex.update(white_sigma_a=white_np, Rd_white=Rw, Rd_white_stderr=Rw_se, R_white=Sw,
+                  R_white_stderr=Sw_se, max_path=max_path)
     return MCResult(
         sigma_a=sigma_a, sigma_s=sigma_s, g=g, eta=eta,
         thickness=float(thickness) if slab else math.inf, theta=theta, photons=photons,
@@ -978,7 +1048,8 @@ def simulate_halfspace(sigma_a: float, sigma_s: float, g: float, eta: float, pho
                        dtype: torch.dtype = torch.float32, roulette_threshold: float = 1e-4,
                        roulette_chance: float = 0.1, progress: bool = False,
                        max_iterations: int | None = None, compile: bool | str = "auto",
-                       events_per_call: int | None = None, workers: int | None = None) -> MCResult:
+                       events_per_call: int | None = None, workers: int | None = None,
+                       white_sigma_a=None, max_path: float | None = None) -> MCResult:
     """Monte Carlo of a pencil beam entering the half-space ``z > 0`` (MCML physics).
 
     Args:
@@ -1014,6 +1085,16 @@ def simulate_halfspace(sigma_a: float, sigma_s: float, g: float, eta: float, pho
         workers: eager stepper only: independent slot groups run in that many Python threads
             (default 1; on a CPU each torch operation runs on one intra-op thread meanwhile).
             Results depend on ``workers`` (each group has its own generator).
+        white_sigma_a: white Monte Carlo: extra absorption coefficients ``(K,)`` [mm^-1];
+            the profile of the medium with ``sigma_a + white_sigma_a[k]`` for each comes from
+            the same photons (``MCResult.Rd_white``): in MCML physics a photon's path does not
+            depend on the absorption, which only scales the weight of an escape by
+            ``exp(-sigma_a L)``, ``L`` the path length [mm]. Eager stepper only. Run it with
+            ``sigma_a = 0`` and a ``max_path`` for a whole family of media at once.
+        max_path: with ``white_sigma_a``: drop a photon whose path reaches ``max_path`` [mm]
+            (its weight is tallied as a roulette loss, so the energy balance closes); the
+            white profiles then miss paths longer than it, which weigh at most
+            ``exp(-(sigma_a + white_sigma_a[k]) max_path)``.
 
     Returns:
         :class:`MCResult`.
@@ -1021,7 +1102,7 @@ def simulate_halfspace(sigma_a: float, sigma_s: float, g: float, eta: float, pho
     return _simulate("simulate_halfspace", sigma_a, sigma_s, g, eta, None, photons, r_edges,
                      theta, xy_edges, seed, n_batches, pool_size, device, dtype,
                      roulette_threshold, roulette_chance, progress, max_iterations, compile,
-                     events_per_call, workers)
+                     events_per_call, workers, white_sigma_a, max_path)
 
 
 def simulate_slab(sigma_a: float, sigma_s: float, g: float, eta: float, thickness: float,
