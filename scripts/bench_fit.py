@@ -164,7 +164,8 @@ def run_one(name, ds, cfg, progress, relit=None):
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t0 = time.perf_counter()
-    model, build = build_model(ds.atlas, cfg, len(ds.wavelengths_nm))
+    model, build = build_model(ds.atlas, cfg, len(ds.wavelengths_nm),
+                               physics=ds.manifest.get("physics"))
     build_s = time.perf_counter() - t0
     data = load_impulses(ds, model.valid_index)
     train, hold = make_split(data, cfg.holdout_fraction, cfg.seed)

@@ -24,23 +24,34 @@ G_VALUES = (0.0, 0.5, 0.9)
 ETAS = (1.0, 1.4)
 SIGMA_AS = (0.02, 0.1)  # with sigma_s' = 1: reduced albedo 0.98 and 0.91
 PHOTONS = {0.0: 100_000, 0.5: 50_000, 0.9: 20_000}  # equal cost: events ~ 1 / (1 - g)
+# --cases offnode: media away from every node of the mc table (g, eta, sigma_a at sigma_s' = 1),
+# 40,000 photons each (times --photons-scale)
+OFFNODE = ((0.2, 1.1, 0.04), (0.45, 1.38, 0.015), (0.7, 1.22, 0.06), (0.85, 1.5, 0.007),
+           (0.6, 1.5, 0.03), (0.1, 1.33, 0.25))
 
 
-def cases():
+def cases(kind: str = "grid"):
+    if kind == "offnode":
+        for g, eta, sa in OFFNODE:
+            PHOTONS.setdefault(g, 40_000)
+            yield dict(sigma_a=sa, sigma_s=1.0 / (1.0 - g), g=g, eta=eta)
+        return
     for g in G_VALUES:
         for eta in ETAS:
             for sa in SIGMA_AS:
                 yield dict(sigma_a=sa, sigma_s=1.0 / (1.0 - g), g=g, eta=eta)
 
 
-def profile(cache: Path, c: dict, seed: int = 1) -> dict:
+def profile(cache: Path, c: dict, seed: int = 1, scale: float = 1.0) -> dict:
     from torchsss.physics.montecarlo import simulate_halfspace
 
-    name = f"mc_g{c['g']}_eta{c['eta']}_sa{c['sigma_a']}_s{seed}.npz"
+    n = int(PHOTONS[c["g"]] * scale)
+    tag = "" if scale == 1.0 else f"_n{n}"
+    name = f"mc_g{c['g']}_eta{c['eta']}_sa{c['sigma_a']}_s{seed}{tag}.npz"
     path = cache / name
     if not path.is_file():
         t = time.time()
-        res = simulate_halfspace(c["sigma_a"], c["sigma_s"], c["g"], c["eta"], PHOTONS[c["g"]],
+        res = simulate_halfspace(c["sigma_a"], c["sigma_s"], c["g"], c["eta"], n,
                                  r_edges=np.linspace(0.0, 10.0, 101), seed=seed, compile=False)
         np.savez(path, r_edges=res.r_edges, Rd=res.Rd, Rd_stderr=res.Rd_stderr,
                  Rd_single=res.Rd_single, eta=res.eta, sigma_a=res.sigma_a,
@@ -54,7 +65,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cache", type=Path, required=True, help="folder for the MC profiles")
     ap.add_argument("--simulate-only", action="store_true")
-    ap.add_argument("--models", nargs="+", default=["robin", "dipole", "better-dipole"])
+    ap.add_argument("--cases", choices=("grid", "offnode"), default="grid",
+                    help="grid: the 12 media (g 0/0.5/0.9 x eta 1/1.4 x alpha' 0.98/0.91); "
+                         "offnode: 6 media between the mc table's nodes")
+    ap.add_argument("--photons-scale", type=float, default=1.0,
+                    help="photons per profile times this (1: 1e5 / 5e4 / 2e4 for g 0 / 0.5 / 0.9)")
+    ap.add_argument("--models", nargs="+", default=["mc", "robin", "dipole", "better-dipole"])
     ap.add_argument("--rules", nargs="+", default=["none", "auto", "0.5xmfp", "1xmfp", "2xmfp"],
                     help="'none' (every bin), 'auto' (the default rule) or 'Kxmfp' "
                          "(r_min='auto' with AUTO_R_MIN_MFP[model] = K)")
@@ -67,7 +83,7 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     args.cache.mkdir(parents=True, exist_ok=True)
-    data = [(c, profile(args.cache, c)) for c in cases()]
+    data = [(c, profile(args.cache, c, scale=args.photons_scale)) for c in cases(args.cases)]
     if args.simulate_only:
         return
     from torchsss.physics import profile_fit as pf

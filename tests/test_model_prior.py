@@ -63,7 +63,7 @@ class TestFootprint:
             footprint_rd(torch.tensor(0.1), 0.5, 1.0, 0.0, 0.01, 1.5, 1.4, samples=0)
 
     def test_bad_profile(self):
-        with pytest.raises(ValueError, match=r"profile_rd\(\): name must be one of"):
+        with pytest.raises(ValueError, match=r"profile_rd\(\): profile must be one of"):
             footprint_rd(torch.tensor(0.1), 0.5, 1.0, 0.0, 0.01, 1.5, 1.4, profile="gauss")
         with pytest.raises(ValueError, match=r"PhysicalPrior\(\): profile must be one of"):
             PhysicalPrior(torch.tensor([0.01]), torch.tensor([1.0]), 1.4, 5, 1.0, profile="x")

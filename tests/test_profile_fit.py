@@ -47,7 +47,7 @@ class TestFitProfile:
     def test_channels(self):
         sa, sp = [0.0032, 0.017, 0.048], [2.19, 2.62, 3.00]  # Jensen 2001 skimmed milk-like
         rd, se = noisy_profile(sa, sp, 1.3, "dipole", seed=3, channels=True)
-        # the dipole's own profile: name the model (the default is robin since issue 12)
+        # the dipole's own profile: name the model (the default is mc since issue 12)
         f = fit_profile(EDGES, rd, se, 1.3, model="dipole")
         assert f.sigma_a.shape == (3,)
         np.testing.assert_allclose(f.sigma_a, sa, rtol=0.05)
@@ -221,8 +221,8 @@ class TestFitProfileRobin:
     def test_noise_free_recovers(self, r_min):
         sa, sp, eta = 0.05, 1.2, 1.3
         rd = robin_profile(sa, sp, eta)
-        f = fit_profile(EDGES, rd, 0.01 * rd, eta, r_min=r_min)
-        assert f.model == "robin"  # the default
+        f = fit_profile(EDGES, rd, 0.01 * rd, eta, "robin", r_min=r_min)
+        assert f.model == "robin"
         assert f.sigma_a == pytest.approx(sa, rel=1e-4)
         assert f.sigma_s_prime == pytest.approx(sp, rel=1e-4)
         assert f.warning is None and f.chi2 < 1e-6
@@ -237,18 +237,18 @@ class TestFitProfileRobin:
         rd = robin_profile(0.05, 1.2, 1.3)
         with pytest.raises(ValueError, match=r"fit_profile\(\): r_min must be 'auto', None or a "
                                              r"number >= 0 \[mm\]; got -1"):
-            fit_profile(EDGES, rd, 0.01 * rd, 1.3, r_min=-1.0)
+            fit_profile(EDGES, rd, 0.01 * rd, 1.3, "robin", r_min=-1.0)
         with pytest.raises(ValueError, match=r"fit_profile\(\): r_min must be .*; got 'near'"):
-            fit_profile(EDGES, rd, 0.01 * rd, 1.3, r_min="near")
+            fit_profile(EDGES, rd, 0.01 * rd, 1.3, "robin", r_min="near")
         with pytest.raises(ValueError, match=r"fit_profile\(\): r_min must leave at least 3 "
                                              r"bins with Rd > 0 \(r_min <= 19.25 mm here\); "
                                              r"got 19.5"):
-            fit_profile(EDGES, rd, 0.01 * rd, 1.3, r_min=19.5)
+            fit_profile(EDGES, rd, 0.01 * rd, 1.3, "robin", r_min=19.5)
 
     def test_channels_carry_r_min_and_warning(self):
         edges = np.linspace(0.0, 10.0, 201)
         rd = np.stack([robin_profile(0.01, 1.0, 1.3, edges), robin_profile(0.1, 3.0, 1.3, edges)])
-        f = fit_profile(edges, rd, 0.01 * rd, 1.3)
+        f = fit_profile(edges, rd, 0.01 * rd, 1.3, "robin")
         np.testing.assert_allclose(f.sigma_a, [0.01, 0.1], rtol=1e-4)
         # auto: 0.25 / sigma_t' snapped up to the 0.05 mm edges
         np.testing.assert_allclose(f.r_min, [0.25, 0.1])
@@ -279,13 +279,25 @@ def mc_profile(tmp_path_factory):
 class TestFitProfileMC:
     def test_default_fit_and_dipole_far_off(self, mc_profile):
         res, _ = mc_profile
-        # scripts/bench_profile_fit.py (12 media, 2e4-1e5 photons): the default (robin,
-        # r_min="auto") lands within -2..+32 % in sigma_a and -13..+28 % in sigma_s'; this
-        # medium measured +32 % / -9 % there, +32..+36 % / -6..-8 % over 4 seeds here
-        f = fit_profile(res.r_edges, res.Rd, res.Rd_stderr, res.eta)
-        assert f.model == "robin" and f.r_min == pytest.approx(0.3)
-        assert abs(f.sigma_a / MC_CASE["sigma_a"] - 1.0) < 0.5
-        assert abs(f.sigma_s_prime / MC_SP - 1.0) < 0.2
+        # the default, mc (the Monte Carlo table), every bin: scripts/bench_profile_fit.py
+        # measures it within 2 % on 12 media; here 30,000 photons, so within 5 % / 3 %
+        f = fit_profile(res.r_edges, res.Rd, res.Rd_stderr, res.eta, g=MC_CASE["g"])
+        assert f.model == "mc" and f.r_min == 0.0 and f.n_bins == 80 and not f.g_fitted
+        assert abs(f.sigma_a / MC_CASE["sigma_a"] - 1.0) < 0.05
+        assert abs(f.sigma_s_prime / MC_SP - 1.0) < 0.03
+        assert f.warning is None and f.reduced_chi2 < 2.0
+        # g unknown: fitted too, within 0.1 of the truth, and the coefficients still close
+        u = fit_profile(res.r_edges, res.Rd, res.Rd_stderr, res.eta)
+        assert u.g_fitted and abs(u.g - MC_CASE["g"]) < 0.1 and u.dof == 77
+        assert abs(u.sigma_a / MC_CASE["sigma_a"] - 1.0) < 0.08
+        assert abs(u.sigma_s_prime / MC_SP - 1.0) < 0.05
+        # robin (diffusion) with its near-source cut: measured +32 % / -9 % there, +32..+36 % /
+        # -6..-8 % over 4 seeds here
+        r = fit_profile(res.r_edges, res.Rd, res.Rd_stderr, res.eta, "robin")
+        assert r.r_min == pytest.approx(0.3) and np.isnan(r.g)
+        assert abs(r.sigma_a / MC_CASE["sigma_a"] - 1.0) < 0.5
+        assert abs(r.sigma_s_prime / MC_SP - 1.0) < 0.2
+        assert abs(r.sigma_a / MC_CASE["sigma_a"] - 1.0) > abs(f.sigma_a / MC_CASE["sigma_a"] - 1.0)
         # the classical dipole over every bin: sigma_s' far off (measured +47 % there,
         # +33..+71 % over 4 seeds here), with a warning
         d = fit_profile(res.r_edges, res.Rd, res.Rd_stderr, res.eta, "dipole", r_min=None)
@@ -326,3 +338,38 @@ class TestFitProfileMC:
         assert needle in err and err.count("\n") == 1 and "Traceback" not in err
         if value == "50":
             assert err.rstrip().endswith("got 50")
+
+
+class TestFitProfileMCModelCLI:
+    def test_g_from_option_file_or_fit(self, mc_profile, tmp_path, capsys):
+        res, path = mc_profile
+        assert main(["fit-profile", path, "--json"]) == 0  # the file's g (0.5)
+        fit = json.loads(capsys.readouterr().out)
+        assert fit["model"] == "mc" and fit["g"] == 0.5 and fit["g_fitted"] is False
+        assert abs(fit["sigma_s_prime"] / MC_SP - 1.0) < 0.03
+        assert main(["fit-profile", path, "--g", "0.3"]) == 0
+        assert "mc, g given 0.3, eta 1" in capsys.readouterr().out
+        # a measured profile (g NaN): fitted
+        p = _write(tmp_path / "m.npz", r_edges=res.r_edges, Rd=res.Rd, Rd_stderr=res.Rd_stderr,
+                   eta=1.0, g=np.nan)
+        assert main(["fit-profile", p, "--json"]) == 0
+        fit = json.loads(capsys.readouterr().out)
+        assert fit["g_fitted"] is True and abs(fit["g"] - 0.5) < 0.1
+
+    @pytest.mark.parametrize("argv,needle", [
+        (["--g", "1.2"], "--g must lie in [0, 0.9] (the mc table's range); got 1.2"),
+        (["--model", "robin", "--g", "0.5"], "--g applies to --model mc only"),
+    ])
+    def test_bad_g(self, mc_profile, capsys, argv, needle):
+        _, path = mc_profile
+        assert main(["fit-profile", path, *argv]) == 2
+        err = capsys.readouterr().err
+        assert needle in err and err.count("\n") == 1
+
+    def test_file_g_out_of_range(self, mc_profile, tmp_path, capsys):
+        res, _ = mc_profile
+        p = _write(tmp_path / "g95.npz", r_edges=res.r_edges, Rd=res.Rd, Rd_stderr=res.Rd_stderr,
+                   eta=1.0, g=0.95)
+        assert main(["fit-profile", p]) == 2
+        assert "g = 0.95 lies outside the mc table's range [0, 0.9]; pass --g" in (
+            capsys.readouterr().err)

@@ -82,5 +82,5 @@ class TestProfiles:
         assert profiles.profile_rd("dipole") is dipole.dipole_rd
 
     def test_unknown_profile(self):
-        with pytest.raises(ValueError, match=r"profile_rd\(\): name must be one of"):
+        with pytest.raises(ValueError, match=r"profile_rd\(\): profile must be one of"):
             profiles.profile_rd("jensen")

@@ -163,7 +163,8 @@ def run_demo(out_dir="demo_out", *, quick: bool = False, settings: DemoSettings 
     ds = ImpulseDataset(out / "dataset")
     cfg_h = _fit_config(s, homogeneous=True)
     torch.manual_seed(s.seed)
-    base, _ = build_model(ds.atlas, cfg_h, len(ds.wavelengths_nm))
+    base, _ = build_model(ds.atlas, cfg_h, len(ds.wavelengths_nm),
+                          physics=ds.manifest.get("physics"))
     data = load_impulses(ds, base.valid_index)
     res_h = fit(base, data, cfg_h, train=res.train, holdout=res.holdout, progress=progress)
     ev_h = evaluate(res_h.model, data, res.holdout)

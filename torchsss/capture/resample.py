@@ -666,7 +666,7 @@ def _finish(run: _Run, brackets, out: Path, atlas_path) -> dict:
         "atlas": "atlas.npz", "texture_size": [H, W],
         "wavelengths_nm": [float(w) for w in run.wl],
         "units": {"length": "mm", "flux": "W", "response": "W mm^-2"},
-        "eta": float(run.opt.eta), "resample": RESAMPLE_FILE,
+        "eta": float(run.opt.eta), "physics": "measured", "resample": RESAMPLE_FILE,
         "session_id": run.session.session_id, "impulses": entries,
     }
     light = [b for b in brackets if b.kind == "light"]

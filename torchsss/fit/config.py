@@ -80,10 +80,15 @@ class ModelConfig:
     (``texel_residual``, per texel pair, is off by default: only a hit at that texel trains its
     entries, it did not lower the held-out error on the veined plate or the demo, and at DISCO
     size it is 96 % of the parameters and 4.5x the step time). ``profile`` is
-    the prior's radial profile: ``robin`` (the exact half-space diffusion solution; default),
-    ``dipole``, ``better-dipole``. ``init``: ``homogeneous`` (default) first fits the maps as
-    one material for ``optim.init_steps`` steps (``fit.homogeneous_start``), so the fit starts
-    from, and with ``optim.select = "validation"`` can fall back to, the best homogeneous model;
+    the prior's radial profile: ``auto`` (default: the one right for the data, from the
+    dataset manifest's ``physics``: ``mc`` for ``"measured"`` impulses (captures resampled by
+    ``torchsss resample``), ``robin`` for ``"diffusion"`` (the simulator) and for a dataset
+    that does not say), ``robin`` (the exact half-space diffusion solution), ``mc`` (real
+    transport, the Monte Carlo table; ``"mc:G"`` names the HG anisotropy, default
+    ``physics.profiles.MC_DEFAULT_G`` = 0.8), ``dipole``, ``better-dipole``. ``init``:
+    ``homogeneous`` (default) first fits the maps as one material for ``optim.init_steps``
+    steps (``fit.homogeneous_start``), so the fit starts from, and with
+    ``optim.select = "validation"`` can fall back to, the best homogeneous model;
     ``material`` starts from the preset (on the model's own data the maps then recover faster:
     tests/test_fit.py, < 0.03 instead of 0.080 after 150 steps).
 
@@ -119,7 +124,7 @@ class ModelConfig:
     modulation: bool = True
     radial_knots: int = 24
     footprint_samples: int = 4
-    profile: str = "robin"
+    profile: str = "auto"
     radial_energy: str = "preserve"
     learn_eta: bool = True
     init: str = "homogeneous"
@@ -363,13 +368,17 @@ def _validate(cfg: FitConfig, source: str) -> None:
     if m.radial_knots == 1 or m.radial_knots < 0:
         bad("model.radial_knots", "be 0 or >= 2", m.radial_knots)
     from torchsss.model.prior import RADIAL_ENERGY
-    from torchsss.physics.profiles import PROFILES
+    from torchsss.physics.profiles import PROFILES, parse_profile
 
     if cfg.regularization.maps_smoothness_norm not in ("l2", "group-tv"):
         bad("regularization.maps_smoothness_norm", "be one of ['l2', 'group-tv']",
             cfg.regularization.maps_smoothness_norm)
-    if m.profile not in PROFILES:
-        bad("model.profile", f"be one of {list(PROFILES)}", m.profile)
+    if m.profile != "auto":
+        try:
+            parse_profile(m.profile)
+        except ValueError:
+            bad("model.profile", f"be 'auto', one of {list(PROFILES)} or 'mc:G' (G the HG "
+                "anisotropy in [0, 0.9])", m.profile)
     if m.footprint_samples < 1:
         bad("model.footprint_samples", "be >= 1", m.footprint_samples)
     if m.max_pairs < 0:

@@ -350,7 +350,18 @@ def resolve_kernel_size(atlas, kernel_size: int) -> int:
     return auto_kernel_size(float(texel_geometry_from_atlas(atlas)["area"].sqrt().median()))
 
 
-def build_model(atlas, config: FitConfig, channels: int) -> tuple[HierarchicalTransfer, dict]:
+def resolve_profile(profile: str, physics: str | None = None) -> str:
+    """``[model] profile`` for a dataset whose manifest says ``physics``: ``auto`` is ``mc``
+    for ``"measured"`` impulses (real transport), else ``robin`` (the exact diffusion
+    profile: what a diffusion simulation, ``"diffusion"``, converges to; also a dataset that
+    does not say); any other name is kept."""
+    if profile != "auto":
+        return profile
+    return "mc" if physics == "measured" else "robin"
+
+
+def build_model(atlas, config: FitConfig, channels: int, physics: str | None = None
+                ) -> tuple[HierarchicalTransfer, dict]:
     """The model of ``config.model`` on ``atlas`` and the plain ``build`` dict describing it."""
     m = config.model
     sa, ssp, eta = _initial_coefficients(m, channels)
@@ -371,7 +382,7 @@ def build_model(atlas, config: FitConfig, channels: int) -> tuple[HierarchicalTr
         footprint_samples=m.footprint_samples,
         max_pairs=m.max_pairs or None,
         far_energy=m.far_energy or None,
-        profile=m.profile,
+        profile=resolve_profile(m.profile, physics),
         handoff=m.handoff,
         radial_energy=m.radial_energy,
     )
@@ -803,7 +814,8 @@ def fit_dataset(data_dir, out, config: FitConfig | None = None, *, resume: bool 
         from torchsss.data.packed import open_packed
 
         open_packed(packed, ds, ds.atlas.valid_index, manifest_sha256=data_info["manifest_sha256"])
-    model, build = build_model(ds.atlas, cfg, len(ds.wavelengths_nm))
+    model, build = build_model(ds.atlas, cfg, len(ds.wavelengths_nm),
+                               physics=ds.manifest.get("physics"))
     data = load_impulses(ds, model.valid_index, progress=progress, config=cfg.impulses,
                          packed=packed, manifest_sha256=data_info["manifest_sha256"])
     train, hold = make_split(data, cfg.holdout_fraction, cfg.seed)

@@ -25,7 +25,7 @@ import torch
 from torch import nn
 
 from torchsss._checks import TorchSSSValueError, check_positive
-from torchsss.physics.profiles import PROFILES, profile_rd
+from torchsss.physics.profiles import parse_profile, profile_rd
 
 __all__ = ["PhysicalPrior", "footprint_rd", "RADIAL_ENERGY"]
 
@@ -118,9 +118,7 @@ class PhysicalPrior(nn.Module):
     ):
         super().__init__()
         fn = "PhysicalPrior"
-        if profile not in PROFILES:
-            raise TorchSSSValueError(f"{fn}(): profile must be one of {list(PROFILES)}; "
-                                     f"got {profile!r}")
+        parse_profile(profile, fn)
         sa = torch.as_tensor(sigma_a, dtype=torch.get_default_dtype())
         ssp = torch.as_tensor(sigma_s_prime, dtype=torch.get_default_dtype())
         check_positive(fn, "sigma_a", sa)

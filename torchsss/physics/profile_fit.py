@@ -1,4 +1,4 @@
-"""Fit sigma_a and sigma_s' of a diffusion model to a binned radial reflectance profile.
+"""Fit sigma_a and sigma_s' of a profile model to a binned radial reflectance profile.
 
 The profile is what ``torchsss mc`` writes (or a measurement in the same format): annulus edges
 ``r_edges`` [mm], annulus averages ``Rd`` [mm^-2] and their standard errors ``Rd_stderr``. The
@@ -7,7 +7,13 @@ model is compared through its own annulus averages, never through its value at t
 Models (``MODELS``):
 
 =================  ==========================================================================
-``robin``          (default) the exact half-space solution of the diffusion equation with the
+``mc``             (default) real transport: the Monte Carlo table of
+                   :mod:`torchsss.physics.mc_profile` (robin times a tabulated correction,
+                   over reduced albedo, HG anisotropy ``g`` and ``eta``); ``g`` given, or
+                   fitted as a third parameter; every bin is used (``r_min="auto"`` cuts
+                   nothing), and the table's accuracy ``TABLE_REL_ERR`` is added to each bin's
+                   relative error in quadrature; annulus averages by :func:`mc_rd_annulus`
+``robin``          the exact half-space solution of the diffusion equation with the
                    Robin boundary, :func:`torchsss.physics.robin.robin_rd`; annulus averages by
                    :func:`robin_rd_annulus` (Gauss-Legendre in ``r``, see below)
 ``dipole``         the classical dipole (Jensen et al. 2001), exact annulus averages
@@ -39,7 +45,10 @@ coefficients (``r_min = 2 / sigma_t'``: robin sigma_a -98 to +157 %, sigma_s' -7
 auto cuts (0.25 mean free paths for robin and the dipole, 0.35 for the better dipole) minimize the
 worst case measured: robin sigma_a -2 to +32 %, sigma_s' -13 to +28 %; better dipole sigma_a -5
 to +40 %, sigma_s' -3 to +15 % (within 5 % / 3 % in 2 of 12 media). None reaches 5 % / 3 % in
-general: that needs a transport-accurate model near the source, not a cut.
+general: that needs a transport-accurate model near the source, not a cut: ``mc`` is that model.
+On the same 12 media with 2e6 / 1e6 / 4e5 photons (g 0 / 0.5 / 0.9) and ``g`` fitted, ``mc``
+over every bin lands within 0.7 % in sigma_a and 0.4 % in sigma_s' (chi2/dof 0.5-1.0; with 4x
+fewer photons 1.1 % / 0.9 %), while robin with its cut is 35 % / 26 % off at worst.
 
 The fit is weighted least squares in log space: with ``theta = (ln sigma_a, ln sigma_s')`` it
 minimizes ``chi2 = sum_i ((ln M_i(theta) - ln Rd_i) / (Rd_stderr_i / Rd_i))^2`` over the bins with
@@ -69,6 +78,8 @@ import numpy as np
 import torch
 
 from torchsss._checks import TorchSSSValueError, check_edges
+from torchsss.physics.mc_profile import mc_rd_annulus
+from torchsss.physics.robin import robin_rd_annulus
 
 __all__ = [
     "ProfileFit",
@@ -76,16 +87,20 @@ __all__ = [
     "fit_profile",
     "load_profile",
     "robin_rd_annulus",
+    "mc_rd_annulus",
     "MODELS",
     "AUTO_R_MIN_MFP",
     "CHI2_WARN",
 ]
 
-MODELS = ("robin", "dipole", "better-dipole")
+MODELS = ("mc", "robin", "dipole", "better-dipole")
+# mc with g unknown: g fitted over this scan (its least chi-square), then golden-section search
+G_SCAN = np.linspace(0.0, 0.9, 7)
+G_TOL = 0.01
 # auto r_min: bins inside this many transport mean free paths 1 / sigma_t' of the fit are left out
 # (scripts/bench_profile_fit.py: per model, the cut with the smallest worst-case error on 12 MC
 # media; 0.5, 1 and 2 mean free paths do worse, 2 by up to +157 % in sigma_a, +270 % in sigma_s')
-AUTO_R_MIN_MFP = {"robin": 0.25, "dipole": 0.25, "better-dipole": 0.35}
+AUTO_R_MIN_MFP = {"mc": 0.0, "robin": 0.25, "dipole": 0.25, "better-dipole": 0.35}
 AUTO_ROUNDS = 4
 # chi2 / dof above which the fit carries a warning
 CHI2_WARN = 3.0
@@ -115,6 +130,8 @@ class ProfileFit:
             ``r_min="auto"`` the value the iteration settled on, snapped to a bin edge).
         warning: ``None``, or one line saying that the model does not describe the data
             (``chi2 / dof > CHI2_WARN``) and which ``r_min`` to try (object array for channels).
+        g: mc: the HG anisotropy used (given, or fitted when ``g_fitted``); NaN for the
+            diffusion models, which do not depend on it.
     """
 
     sigma_a: float | np.ndarray
@@ -131,6 +148,8 @@ class ProfileFit:
     converged: bool | np.ndarray
     r_min: float | np.ndarray = 0.0
     warning: str | None | np.ndarray = None
+    g: float | np.ndarray = math.nan
+    g_fitted: bool | np.ndarray = False
 
     @property
     def reduced_chi2(self):
@@ -151,52 +170,19 @@ class ProfileFit:
 # Annulus averages of the models
 
 
-def robin_rd_annulus(r_lo, r_hi, sigma_a, sigma_s_prime, eta, nodes: int = 8,
-                     fresnel: str = "polynomial") -> torch.Tensor:
-    """Average of :func:`torchsss.physics.robin.robin_rd` over the annuli ``[r_lo, r_hi)`` [mm^-2].
-
-    Gauss-Legendre quadrature in ``r`` with ``nodes`` nodes per annulus and the weight ``2 pi r``,
-    with the dipole's exact average as control variate, eq. (1) of the module docstring.
-    Differentiable in all arguments; broadcasts; float64 in, float64 out.
-
-    Args:
-        r_lo, r_hi: inner and outer radii [mm], ``0 <= r_lo < r_hi < inf``, broadcastable.
-        sigma_a, sigma_s_prime: coefficients [mm^-1] (> 0), eta: index of the medium.
-        nodes: Gauss-Legendre nodes per annulus.
-
-    Returns:
-        The annulus averages, of the broadcast shape of the arguments.
-    """
-    from scipy.special import roots_legendre
-
-    from torchsss.physics.dipole import dipole_rd, dipole_rd_annulus
-    from torchsss.physics.robin import robin_rd
-
-    exact = dipole_rd_annulus(r_lo, r_hi, sigma_a, sigma_s_prime, eta, model="dipole",
-                              fresnel=fresnel)
-    dt, dev = exact.dtype, exact.device
-
-    def t(v):
-        return torch.as_tensor(v, dtype=dt, device=dev)[..., None]
-
-    x, w = roots_legendre(int(nodes))
-    x = torch.as_tensor(0.5 * (x + 1.0), dtype=dt, device=dev)
-    w = torch.as_tensor(0.5 * w, dtype=dt, device=dev)
-    lo, hi = t(r_lo), t(r_hi)
-    # nodes r_k in each annulus; the common factor 2 pi (r_hi - r_lo) cancels in the ratio (1)
-    r = lo + (hi - lo) * x
-    sa, sp, et = t(sigma_a), t(sigma_s_prime), t(eta)
-    wr = w * r
-    num = (wr * robin_rd(r, sa, sp, et, fresnel=fresnel)).sum(-1)
-    den = (wr * dipole_rd(r, sa, sp, et, fresnel=fresnel)).sum(-1)
-    return exact * num / den
-
-
-def _model_fn(model: str, coarse: bool = False):
+def _model_fn(model: str, coarse: bool = False, g: float = 0.0):
     """``f(r_lo, r_hi, sigma_a, sigma_s_prime, eta)``: the model's annulus averages; ``coarse``
-    (for the starting grid only) takes 2 quadrature nodes per bin for robin."""
+    (for the starting grid only) takes 2 quadrature nodes per bin for robin and mc; ``g`` is
+    mc's anisotropy."""
     from torchsss.physics.dipole import dipole_rd_annulus
 
+    if model == "mc":
+        nodes = 2 if coarse else 8
+
+        def h(r_lo, r_hi, sigma_a, sigma_s_prime, eta):
+            return mc_rd_annulus(r_lo, r_hi, sigma_a, sigma_s_prime, eta, g, nodes=nodes)
+
+        return h
     if model == "robin":
         nodes = 2 if coarse else 8
 
@@ -215,7 +201,7 @@ def _model_fn(model: str, coarse: bool = False):
 # The fit
 
 
-def _start_grid(lo, hi, y, s, eta_t, model):
+def _start_grid(lo, hi, y, s, eta_t, model, g=0.0):
     """Coarse log grid of ``theta`` (scaled by the profile's extent) and the squared normalized
     residual of every bin at every grid point: ``(G, 2)``, ``(G, n)``. The start of a fit over
     any subset of these bins is the grid point with the least sum over that subset."""
@@ -225,18 +211,18 @@ def _start_grid(lo, hi, y, s, eta_t, model):
     ls = torch.linspace(math.log(1e-2), math.log(1e3), 36, dtype=f64) - math.log(r_scale / 10)
     grid = torch.stack(torch.meshgrid(la, ls, indexing="ij"), -1).reshape(-1, 2)
     with torch.no_grad():
-        m = _model_fn(model, coarse=True)(lo, hi, torch.exp(grid[:, 0:1]),
+        m = _model_fn(model, coarse=True, g=g)(lo, hi, torch.exp(grid[:, 0:1]),
                                           torch.exp(grid[:, 1:2]), eta_t)
         z2 = ((torch.log(torch.clamp(m, min=1e-300)) - y) / s) ** 2
     z2 = torch.where(torch.isfinite(z2), z2, torch.full_like(z2, math.inf))
     return grid, z2
 
 
-def _fit_bins(lo, hi, y, s, eta_t, model, max_iter, scaled, theta0):
+def _fit_bins(lo, hi, y, s, eta_t, model, max_iter, scaled, theta0, g=0.0):
     """Weighted least squares in log space over the given bins (float64 tensors), from
     ``theta0 = (ln sigma_a, ln sigma_s')``."""
     n = lo.numel()
-    f = _model_fn(model)
+    f = _model_fn(model, g=g)
 
     def chi2_of(theta, f=f):
         # a line search may probe far out: keep exp(theta) finite (chi2 is huge there anyway)
@@ -296,7 +282,51 @@ def _cut_at(r_lo, pos, r):
     return float(cand.min()) if cand.size else None
 
 
-def _fit_one(r_lo, r_hi, rd, se, eta, model, max_iter, scaled, init, r_min):
+def _fit_one_g(r_lo, r_hi, rd, se, eta, model, max_iter, scaled, init, r_min, g):
+    """:func:`_fit_one` at the given ``g``, or, for ``mc`` with ``g = None``, with ``g`` fitted
+    too: the least chi-square over ``G_SCAN``, refined by golden-section search in the scan
+    step around it (to ``G_TOL``); ``dof`` then counts ``g`` as a third parameter."""
+    if model != "mc" or g is not None:
+        out = _fit_one(r_lo, r_hi, rd, se, eta, model, max_iter, scaled, init, r_min,
+                       0.0 if g is None else float(g))
+        out["g"], out["g_fitted"] = (math.nan if model != "mc" else float(g)), False
+        return out
+    memo: dict = {}
+
+    def chi2_at(gv: float) -> float:
+        gv = round(float(gv), 6)
+        if gv not in memo:
+            # a warm start from the nearest g fitted so far (the coefficients move little with
+            # g); the first fit starts from the grid search (or ``init``)
+            near = min(memo, key=lambda k: abs(k - gv)) if memo else None
+            start = init if near is None else (memo[near]["sigma_a"],
+                                               memo[near]["sigma_s_prime"])
+            memo[gv] = _fit_one(r_lo, r_hi, rd, se, eta, model, max_iter, scaled, start, r_min,
+                                gv, warn=False)
+        return memo[gv]["chi2"]
+
+    scan = [chi2_at(gv) for gv in G_SCAN]
+    i = int(np.argmin(scan))
+    step = float(G_SCAN[1] - G_SCAN[0])
+    a, b = max(float(G_SCAN[0]), G_SCAN[i] - step), min(float(G_SCAN[-1]), G_SCAN[i] + step)
+    ratio = (math.sqrt(5.0) - 1.0) / 2.0
+    c, d = b - ratio * (b - a), a + ratio * (b - a)
+    while b - a > G_TOL:
+        if chi2_at(c) < chi2_at(d):
+            b, d = d, c
+            c = b - ratio * (b - a)
+        else:
+            a, c = c, d
+            d = a + ratio * (b - a)
+    g_best = min(memo, key=lambda k: memo[k]["chi2"])
+    out = _fit_one(r_lo, r_hi, rd, se, eta, model, max_iter, scaled,
+                   (memo[g_best]["sigma_a"], memo[g_best]["sigma_s_prime"]), r_min, g_best)
+    out["dof"] = out["n_bins"] - 3
+    out["g"], out["g_fitted"] = float(g_best), True
+    return out
+
+
+def _fit_one(r_lo, r_hi, rd, se, eta, model, max_iter, scaled, init, r_min, g=0.0, warn=True):
     fn = "fit_profile"
     pos = (rd > 0) & (se > 0)
     n_pos = int(pos.sum())
@@ -309,6 +339,10 @@ def _fit_one(r_lo, r_hi, rd, se, eta, model, max_iter, scaled, init, r_min):
     def data(use):
         y = torch.log(torch.as_tensor(rd[use], dtype=f64))
         s = torch.as_tensor(se[use] / rd[use], dtype=f64)  # sd of ln Rd
+        if model == "mc":  # the table's own accuracy, in quadrature (module docstring)
+            from torchsss.physics.mc_profile import TABLE_REL_ERR
+
+            s = torch.sqrt(s * s + TABLE_REL_ERR ** 2)
         return (torch.as_tensor(r_lo[use], dtype=f64), torch.as_tensor(r_hi[use], dtype=f64),
                 y, s)
 
@@ -318,10 +352,10 @@ def _fit_one(r_lo, r_hi, rd, se, eta, model, max_iter, scaled, init, r_min):
         use = pos & (r_lo >= cut) if cut > 0 else pos
         if theta0 is None:
             if not grid:
-                grid.extend(_start_grid(*data(pos), eta_t, model))
+                grid.extend(_start_grid(*data(pos), eta_t, model, g))
             c = grid[1][:, torch.as_tensor(use[pos])].sum(-1)
             theta0 = grid[0][int(torch.argmin(c))].clone()
-        out, z2 = _fit_bins(*data(use), eta_t, model, max_iter, scaled, theta0)
+        out, z2 = _fit_bins(*data(use), eta_t, model, max_iter, scaled, theta0, g)
         out["r_min"] = float(cut)
         return out, z2, r_hi[use]
 
@@ -350,7 +384,7 @@ def _fit_one(r_lo, r_hi, rd, se, eta, model, max_iter, scaled, init, r_min):
             # a fresh start each round: the all-bins fit can sit in the degenerate valley
             # (sigma_a -> 0, sigma_s' large) that a warm start would not leave
             out, z2, r_out = fit_cut(cut, theta0)
-    out["warning"] = _misfit_warning(out, z2, r_out, r_lo, pos, fit_cut, model)
+    out["warning"] = _misfit_warning(out, z2, r_out, r_lo, pos, fit_cut, model) if warn else None
     return out
 
 
@@ -386,9 +420,9 @@ def _misfit_warning(out, z2, r_out, r_lo, pos, fit_cut, model):
             f"cut can still bias sigma_a up and sigma_s' down)")
 
 
-def fit_profile(r_edges, Rd, Rd_stderr, eta: float, model: str = "robin", *,
+def fit_profile(r_edges, Rd, Rd_stderr, eta: float, model: str = "mc", *,
                 r_min: float | str | None = "auto", max_iter: int = 200, scaled: bool = False,
-                init=None) -> ProfileFit:
+                init=None, g: float | None = None) -> ProfileFit:
     """Fit ``sigma_a`` and ``sigma_s_prime`` to a binned radial profile (see module docstring).
 
     Args:
@@ -397,13 +431,16 @@ def fit_profile(r_edges, Rd, Rd_stderr, eta: float, model: str = "robin", *,
         Rd_stderr: same shape, standard errors [mm^-2]; bins with ``Rd <= 0`` or
             ``Rd_stderr <= 0`` are left out.
         eta: index of the medium (outside 1).
-        model: ``"robin"`` (default), ``"dipole"`` or ``"better-dipole"``.
+        model: ``"mc"`` (default: real transport, for measured profiles), ``"robin"``,
+            ``"dipole"`` or ``"better-dipole"``.
         r_min: leave out the bins whose inner edge is below ``r_min`` [mm]; ``"auto"`` (default)
-            ``AUTO_R_MIN_MFP[model] / sigma_t'`` of the fit (0.25 transport mean free paths for
-            robin), iterated; ``None`` or 0 keeps every bin.
+            ``AUTO_R_MIN_MFP[model] / sigma_t'`` of the fit (every bin for mc; 0.25 transport
+            mean free paths for robin), iterated; ``None`` or 0 keeps every bin.
         max_iter: L-BFGS iterations.
         scaled: multiply the uncertainties by ``sqrt(max(chi2 / dof, 1))``.
         init: optional starting ``(sigma_a, sigma_s_prime)`` instead of the grid search.
+        g: mc only: the medium's HG anisotropy in ``[0, 0.9]`` (the table's range); ``None``
+            (default) fits it with the coefficients (``ProfileFit.g``, ``g_fitted``).
 
     Returns:
         :class:`ProfileFit` with floats, or ``(C,)`` arrays for a ``(C, B)`` profile
@@ -420,10 +457,18 @@ def fit_profile(r_edges, Rd, Rd_stderr, eta: float, model: str = "robin", *,
     if not (math.isfinite(eta) and eta > 0):
         raise TorchSSSValueError(f"{fn}(): eta must be finite and > 0; got {eta}")
     r_min = _check_r_min(fn, r_min)
+    if g is not None:
+        try:
+            g = float(g)
+        except (TypeError, ValueError):
+            raise TorchSSSValueError(f"{fn}(): g must be a number in [0, 0.9]; got {g!r}") from None
+        if not (0.0 <= g <= 0.9):
+            raise TorchSSSValueError(f"{fn}(): g must lie in [0, 0.9] (the mc table's range); "
+                                     f"got {g:g}")
     squeeze = rd.ndim == 1
     rd2, se2 = np.atleast_2d(rd), np.atleast_2d(se)
-    rows = [_fit_one(e[:-1], e[1:], rd2[c], se2[c], eta, model, max_iter, scaled, init, r_min)
-            for c in range(rd2.shape[0])]
+    rows = [_fit_one_g(e[:-1], e[1:], rd2[c], se2[c], eta, model, max_iter, scaled, init, r_min,
+                       g) for c in range(rd2.shape[0])]
     if squeeze:
         vals = rows[0]
     else:

@@ -10,6 +10,9 @@ flux entering], elementwise, broadcasting and differentiable in all four argumen
 ``dipole``         the classical dipole (Jensen et al. 2001): 2x high at r = 0, 22 % low at
                    2 mm for marble against ``robin``
 ``better-dipole``  d'Eon 2012
+``mc``             real transport: ``robin`` times the Monte Carlo table's correction
+                   (:mod:`torchsss.physics.mc_profile`), for an HG anisotropy ``g``:
+                   ``"mc"`` takes ``MC_DEFAULT_G``, ``"mc:0.9"`` names it (0 to 0.9)
 =================  ==========================================================================
 
 Imports only ``torchsss._checks`` and the other physics modules.
@@ -22,16 +25,47 @@ import math
 import numpy as np
 import torch
 
-from torchsss._checks import TorchSSSValueError, check_choice
+from torchsss._checks import TorchSSSValueError
 
-__all__ = ["PROFILES", "profile_rd", "energy_radius", "energy_beyond"]
+__all__ = ["PROFILES", "MC_DEFAULT_G", "profile_rd", "parse_profile", "energy_radius",
+           "energy_beyond"]
 
-PROFILES = ("robin", "dipole", "better-dipole")
+PROFILES = ("robin", "dipole", "better-dipole", "mc")
+# the anisotropy "mc" assumes when none is named: forward scattering typical of the translucent
+# solids and tissues measured in the literature (g 0.7-0.9); only the near field (within about
+# one transport mean free path) depends on it
+MC_DEFAULT_G = 0.8
+
+
+def parse_profile(name: str, fn: str = "profile_rd") -> tuple[str, float | None]:
+    """``(base, g)`` of a profile name: one of ``PROFILES``, or ``"mc:G"`` (``g`` = G in
+    [0, 0.9]); ``g`` is ``None`` for the diffusion profiles."""
+    if isinstance(name, str) and name.startswith("mc:"):
+        try:
+            g = float(name[3:])
+        except ValueError:
+            g = math.nan
+        if not (0.0 <= g <= 0.9):
+            raise TorchSSSValueError(f"{fn}(): profile 'mc:G' needs G in [0, 0.9] (the HG "
+                                     f"anisotropy of the Monte Carlo table); got {name!r}")
+        return "mc", g
+    if not isinstance(name, str) or name not in PROFILES:
+        raise TorchSSSValueError(f"{fn}(): profile must be one of {list(PROFILES)} or 'mc:G' "
+                                 f"(G the HG anisotropy in [0, 0.9]); got {name!r}")
+    return name, (MC_DEFAULT_G if name == "mc" else None)
 
 
 def profile_rd(name: str):
-    """The ``R_d`` function of the profile ``name`` (one of ``PROFILES``)."""
-    check_choice("profile_rd", "name", name, PROFILES)
+    """The ``R_d`` function ``(r, sigma_a, sigma_s', eta)`` of the profile ``name`` (one of
+    ``PROFILES`` or ``"mc:G"``)."""
+    name, g = parse_profile(name)
+    if name == "mc":
+        from torchsss.physics.mc_profile import mc_rd
+
+        def rd(r, sigma_a, sigma_s_prime, eta, fresnel: str = "polynomial"):
+            return mc_rd(r, sigma_a, sigma_s_prime, eta, g, fresnel=fresnel)
+
+        return rd
     if name == "robin":
         from torchsss.physics.robin import robin_rd
 

@@ -52,6 +52,8 @@ __all__ = [
     "robin_halfspace_total",
     "robin_rd",
     "robin_table",
+    "robin_rd_annulus",
+    "annulus_average",
     "build_robin_table",
     "TABLE_PATH",
 ]
@@ -304,3 +306,52 @@ def robin_rd(r, sigma_a, sigma_s_prime, eta, fresnel: str = "polynomial") -> tor
     s = torch.sqrt(3.0 * sa / sigma_t + torch.finfo(dt).tiny)
     A = boundary_factor_A(t(eta), method=fresnel)
     return R_dip * torch.exp(robin_log_ratio(r_ * sigma_t, s, A))
+
+
+def robin_rd_annulus(r_lo, r_hi, sigma_a, sigma_s_prime, eta, nodes: int = 8,
+                     fresnel: str = "polynomial") -> torch.Tensor:
+    """Average of :func:`torchsss.physics.robin.robin_rd` over the annuli ``[r_lo, r_hi)`` [mm^-2].
+
+    Gauss-Legendre quadrature in ``r`` with ``nodes`` nodes per annulus and the weight ``2 pi r``,
+    with the dipole's exact average as control variate (:func:`annulus_average`).
+    Differentiable in all arguments; broadcasts; float64 in, float64 out.
+
+    Args:
+        r_lo, r_hi: inner and outer radii [mm], ``0 <= r_lo < r_hi < inf``, broadcastable.
+        sigma_a, sigma_s_prime: coefficients [mm^-1] (> 0), eta: index of the medium.
+        nodes: Gauss-Legendre nodes per annulus.
+
+    Returns:
+        The annulus averages, of the broadcast shape of the arguments.
+    """
+    return annulus_average(robin_rd, r_lo, r_hi, sigma_a, sigma_s_prime, eta, nodes, fresnel)
+
+
+def annulus_average(rd, r_lo, r_hi, sigma_a, sigma_s_prime, eta, nodes, fresnel) -> torch.Tensor:
+    """Annulus averages of the point profile ``rd(r, sigma_a, sigma_s', eta, fresnel=)`` over
+    ``[r_lo, r_hi)`` [mm^-2]: Gauss-Legendre in ``r`` (``nodes`` per annulus, weight ``2 pi r``)
+    with the dipole's exact average as control variate, the ratio ``rd / R_dipole`` being smooth
+    and O(1) so the two sums' quadrature errors cancel to first order::
+
+        <R> = <R_dipole>_exact * sum_k w_k r_k R(r_k) / sum_k w_k r_k R_dipole(r_k)
+    """
+    from torchsss.physics.dipole import dipole_rd, dipole_rd_annulus
+
+    exact = dipole_rd_annulus(r_lo, r_hi, sigma_a, sigma_s_prime, eta, model="dipole",
+                              fresnel=fresnel)
+    dt, dev = exact.dtype, exact.device
+
+    def t(v):
+        return torch.as_tensor(v, dtype=dt, device=dev)[..., None]
+
+    x, w = roots_legendre(int(nodes))
+    x = torch.as_tensor(0.5 * (x + 1.0), dtype=dt, device=dev)
+    w = torch.as_tensor(0.5 * w, dtype=dt, device=dev)
+    lo, hi = t(r_lo), t(r_hi)
+    # nodes r_k in each annulus; the common factor 2 pi (r_hi - r_lo) cancels in the ratio (1)
+    r = lo + (hi - lo) * x
+    sa, sp, et = t(sigma_a), t(sigma_s_prime), t(eta)
+    wr = w * r
+    num = (wr * rd(r, sa, sp, et, fresnel=fresnel)).sum(-1)
+    den = (wr * dipole_rd(r, sa, sp, et, fresnel=fresnel)).sum(-1)
+    return exact * num / den

@@ -303,7 +303,7 @@ def simulate_dataset(out_dir, *, object: str = "sphere", material: str = "marble
         "format": "torchsss-impulse-dataset", "version": 1, "mesh": "mesh.ply",
         "atlas": "atlas.npz", "texture_size": [H, W], "wavelengths_nm": wl,
         "units": {"length": "mm", "flux": "W", "response": "W mm^-2"},
-        "eta": float(field.eta),
+        "eta": float(field.eta), "physics": "diffusion",
         "truth": {"material": "truth/material.exr", "visibility": "truth/visibility.exr",
                   "voxels": "truth/voxels.npz", "material_preset": material},
         "simulation": SIMULATION_FILE,
