@@ -33,6 +33,21 @@ def test_interpolation_against_scipy():
     np.testing.assert_allclose(got, ref(pts), rtol=0, atol=1e-10)
 
 
+def test_one_medium_path_against_scipy():
+    # one (g, eta) for all points (the model's case) takes a sliced grid_sample path
+    T = {k: v.numpy() for k, v in mc_table().items()}
+    ref = RegularGridInterpolator((T["g"], T["eta"], T["s"], T["u"]), T["q"], method="linear")
+    rng = np.random.default_rng(1)
+    s = rng.uniform(T["s"][0], T["s"][-1], 300)
+    u = rng.uniform(0.0, T["u"][-1], 300)
+    rho = float(T["rho_scale"]) * np.expm1(u)
+    for g, eta in ((0.37, 1.21), (0.9, 1.0), (0.05, 1.52)):
+        got = mc_log_ratio(torch.as_tensor(rho), torch.as_tensor(s), torch.tensor(g, dtype=f64),
+                           torch.tensor(eta, dtype=f64)).numpy()
+        pts = np.stack([np.full_like(s, g), np.full_like(s, eta), s, u], -1)
+        np.testing.assert_allclose(got, ref(pts), rtol=0, atol=1e-10)
+
+
 def test_border_values_are_held():
     T = mc_table()
     rho = torch.tensor([0.3, 1e4])

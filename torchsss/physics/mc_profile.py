@@ -186,6 +186,10 @@ def mc_log_ratio(rho, s, g, eta) -> torch.Tensor:
     Multilinear in ``(log1p(rho / RHO_SCALE), s, g, eta)`` over the 16 corners of each point's
     cell; every coordinate clamped to the table's range (``g`` beyond 0.9 and ``eta`` beyond
     1.6 take the border's values)."""
+    g_t = g if isinstance(g, torch.Tensor) else torch.as_tensor(g)
+    eta_t = eta if isinstance(eta, torch.Tensor) else torch.as_tensor(eta)
+    if g_t.numel() == 1 and eta_t.numel() == 1:
+        return _log_ratio_one_medium(rho, s, g_t.reshape(()), eta_t.reshape(()))
     rho, s, g, eta = torch.broadcast_tensors(rho, s, g, eta)
     T = mc_table(rho.dtype, str(rho.device))
     q = T["q"]
@@ -204,6 +208,29 @@ def mc_log_ratio(rho, s, g, eta) -> torch.Tensor:
             w = w * (f if hi else 1.0 - f)
         out = out + w * flat[idx]
     return out
+
+
+def _log_ratio_one_medium(rho, s, g, eta) -> torch.Tensor:
+    """:func:`mc_log_ratio` for one ``(g, eta)`` (the model's case: global values), the same
+    multilinear interpolant in fewer operations: the table sliced to ``(s, u)`` at ``(g, eta)``,
+    then sampled bilinearly by ``grid_sample`` with ``s`` as its piecewise-linear node
+    coordinate (the ``s`` nodes are not uniform; the ``u`` nodes are)."""
+    rho, s = torch.broadcast_tensors(rho, s)
+    dt = rho.dtype
+    T = mc_table(dt, str(rho.device))
+    q, s_nodes, u_nodes = T["q"], T["s"], T["u"]
+    n_s, n_u = q.shape[2], q.shape[3]
+    (ig, fg), (ie, fe) = _axis(g.to(dt), T["g"]), _axis(eta.to(dt), T["eta"])
+    q2 = ((1 - fg) * ((1 - fe) * q[ig, ie] + fe * q[ig, ie + 1])
+          + fg * ((1 - fe) * q[ig + 1, ie] + fe * q[ig + 1, ie + 1]))  # (n_s, n_u)
+    i0, f = _axis(s, s_nodes)
+    ys = 2.0 * (i0.to(dt) + f) / (n_s - 1) - 1.0
+    u = torch.log1p(rho / T["rho_scale"])
+    xu = 2.0 * (u - u_nodes[0]) / (u_nodes[-1] - u_nodes[0]) - 1.0
+    grid = torch.stack([xu.reshape(-1), ys.reshape(-1)], -1).reshape(1, 1, -1, 2)
+    val = torch.nn.functional.grid_sample(q2[None, None], grid, mode="bilinear",
+                                          padding_mode="border", align_corners=True)
+    return val.reshape(rho.shape)
 
 
 def mc_rd(r, sigma_a, sigma_s_prime, eta, g, fresnel: str = "polynomial") -> torch.Tensor:
