@@ -26,8 +26,8 @@ SIGMA_AS = (0.02, 0.1)  # with sigma_s' = 1: reduced albedo 0.98 and 0.91
 PHOTONS = {0.0: 100_000, 0.5: 50_000, 0.9: 20_000}  # equal cost: events ~ 1 / (1 - g)
 # --cases offnode: media away from every node of the mc table (g, eta, sigma_a at sigma_s' = 1),
 # 40,000 photons each (times --photons-scale)
-OFFNODE = ((0.2, 1.1, 0.04), (0.45, 1.38, 0.015), (0.7, 1.22, 0.06), (0.85, 1.5, 0.007),
-           (0.6, 1.5, 0.03), (0.1, 1.33, 0.25))
+OFFNODE = ((0.22, 1.1, 0.04), (0.37, 1.38, 0.015), (0.65, 1.22, 0.06), (0.87, 1.5, 0.007),
+           (0.53, 1.5, 0.03), (0.07, 1.33, 0.25))
 
 
 def cases(kind: str = "grid"):

@@ -62,8 +62,8 @@ def simulate(cache: Path, photons: int, seed: int, workers: int, near: bool = Fa
 
 
 # off-node media of the check: (g, eta, alpha'); sigma_s' = 1 /mm
-CHECK_MEDIA = ((0.15, 1.08, 0.93), (0.45, 1.38, 0.985), (0.7, 1.22, 0.96), (0.85, 1.5, 0.993),
-               (0.5, 1.4, 0.6), (0.0, 1.33, 0.997))
+CHECK_MEDIA = ((0.07, 1.08, 0.93), (0.37, 1.38, 0.985), (0.65, 1.22, 0.96), (0.87, 1.5, 0.993),
+               (0.53, 1.4, 0.6), (0.22, 1.33, 0.997))
 
 
 def check(photons: int = 200_000, seed: int = 7) -> list[dict]:
@@ -118,6 +118,9 @@ def main() -> int:
         if args.runs_only:
             return 0
         table = mc_profile.build_mc_table(paths, near)
+        q_se = table.pop("q_se")  # not shipped: its worst resampled value is printed
+        print(f"raw annuli's relative standard error: median {np.median(q_se):.3%}, "
+              f"95th percentile {np.percentile(q_se, 95):.3%}")
         with atomic_write(args.out, "wb") as f:
             np.savez_compressed(f, **table)
         print(f"wrote {args.out}")

@@ -86,7 +86,7 @@ def test_missing_run_is_named(tmp_path):
 
 # fresh ordinary Monte Carlo runs (implicit capture and roulette, not the white runs that made
 # the table) of media between the table's nodes; sigma_s' = 1 /mm
-CASES = [(0.45, 1.38, 0.985), (0.7, 1.22, 0.96)]
+CASES = [(0.37, 1.38, 0.985), (0.65, 1.22, 0.96)]
 
 
 @pytest.mark.parametrize("g,eta,alpha_prime", CASES)

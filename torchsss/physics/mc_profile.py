@@ -43,7 +43,7 @@ TABLE_PATH = Path(__file__).with_name("tables") / "mc_q.npz"
 # table nodes: reduced albedo alpha' = sigma_s' / (sigma_a + sigma_s'), HG anisotropy g, index eta
 ALPHA_PRIME = np.array([0.3, 0.5, 0.65, 0.75, 0.82, 0.88, 0.92, 0.95, 0.97, 0.98, 0.99, 0.995,
                         0.998, 0.999])
-G_NODES = np.array([0.0, 0.3, 0.6, 0.8, 0.9])
+G_NODES = np.array([0.0, 0.15, 0.3, 0.45, 0.6, 0.7, 0.8, 0.85, 0.9])
 ETA_NODES = np.array([1.0, 1.15, 1.3, 1.45, 1.6])
 # the white runs' annuli [mm] at sigma_s' = 1 /mm (rho = r sigma_t' = r (1 + sigma_a))
 R_EDGES = np.concatenate([[0.0], np.geomspace(0.02, 30.0, 48)])
@@ -91,8 +91,9 @@ def build_mc_table(paths, near_paths=(), max_rel_se: float = 0.15) -> dict:
     exceeds ``max_rel_se`` or lying beyond ``TRUST_R`` are left out; the rest is smoothed
     (:func:`_smooth`) and resampled on the common ``u`` axis, held constant beyond its ends.
 
-    Returns ``{"u", "s", "g", "eta", "q" (n_g, n_eta, n_s, n_u), "q_se" (same: the raw
-    annuli's standard error resampled), "rho_scale", "photons"}``.
+    Returns ``{"u", "s", "g", "eta", "q" (n_g, n_eta, n_s, n_u; float32: its accuracy is a
+    per cent), "q_se" (same: the raw annuli's relative standard error resampled; not shipped),
+    "rho_scale", "photons"}``.
     """
     from torchsss.physics.robin import robin_rd_annulus
 
@@ -150,8 +151,9 @@ def build_mc_table(paths, near_paths=(), max_rel_se: float = 0.15) -> dict:
     s_ax = np.sqrt(3.0 * (1.0 - ALPHA_PRIME))
     order = np.argsort(s_ax)  # s increases as alpha' decreases
     return {"u": u_ax, "s": s_ax[order], "g": G_NODES.astype(float),
-            "eta": ETA_NODES.astype(float), "q": q[:, :, order], "q_se": q_se[:, :, order],
-            "rho_scale": np.float64(RHO_SCALE), "photons": photons}
+            "eta": ETA_NODES.astype(float), "q": q[:, :, order].astype(np.float32),
+            "q_se": q_se[:, :, order].astype(np.float32), "rho_scale": np.float64(RHO_SCALE),
+            "photons": photons}
 
 
 # --------------------------------------------------------------------------------------------
