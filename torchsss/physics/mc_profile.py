@@ -221,7 +221,7 @@ def _log_ratio_one_medium(rho, s, g, eta) -> torch.Tensor:
     dt = rho.dtype
     T = mc_table(dt, str(rho.device))
     q, s_nodes, u_nodes = T["q"], T["s"], T["u"]
-    n_s, n_u = q.shape[2], q.shape[3]
+    n_s = q.shape[2]
     (ig, fg), (ie, fe) = _axis(g.to(dt), T["g"]), _axis(eta.to(dt), T["eta"])
     q2 = ((1 - fg) * ((1 - fe) * q[ig, ie] + fe * q[ig, ie + 1])
           + fg * ((1 - fe) * q[ig + 1, ie] + fe * q[ig + 1, ie + 1]))  # (n_s, n_u)
