@@ -356,6 +356,12 @@ class TestFitProfileMCModelCLI:
         fit = json.loads(capsys.readouterr().out)
         assert fit["g_fitted"] is True and abs(fit["g"] - 0.5) < 0.1
 
+    def test_json_is_strict_for_diffusion_models(self, mc_profile, capsys):
+        _, path = mc_profile
+        assert main(["fit-profile", path, "--model", "robin", "--json"]) == 0
+        fit = json.loads(capsys.readouterr().out, parse_constant=lambda c: 1 / 0)  # no NaN
+        assert fit["g"] is None and fit["g_fitted"] is False
+
     @pytest.mark.parametrize("argv,needle", [
         (["--g", "1.2"], "--g must lie in [0, 0.9] (the mc table's range); got 1.2"),
         (["--model", "robin", "--g", "0.5"], "--g applies to --model mc only"),

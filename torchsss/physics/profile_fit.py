@@ -157,7 +157,11 @@ class ProfileFit:
 
     def as_dict(self) -> dict:
         def conv(v):
+            # strict JSON has no NaN: a value that is not defined (g of a diffusion model, the
+            # correlation of a singular fit) becomes None
             a = np.asarray(v)
+            if a.dtype.kind == "f":
+                a = np.where(np.isfinite(a), a, None) if not np.isfinite(a).all() else a
             return a.item() if a.ndim == 0 else a.tolist()
 
         out = {k: conv(getattr(self, k)) for k in self.__dataclass_fields__}
