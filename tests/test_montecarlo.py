@@ -332,3 +332,30 @@ class TestWhiteMonteCarlo:
             mc.simulate_halfspace(0.0, 1.0, 0.0, 1.0, 100, white_sigma_a=[0.1], compile=True)
         with pytest.raises(TorchSSSValueError, match="max_path must be > 0"):
             mc.simulate_halfspace(0.0, 1.0, 0.0, 1.0, 100, white_sigma_a=[0.1], max_path=0.0)
+
+
+def test_white_zero_reproduces_the_run_and_the_cli(tmp_path, capsys):
+    # white_sigma_a = 0 weighs every escape by exp(0) = 1: the run's own profile, exactly
+    r = mc.simulate_slab(0.1, 1.0, 0.5, 1.3, 1.5, 3_000, r_edges=np.linspace(0, 3, 7), seed=2,
+                         white_sigma_a=[0.0, 0.3])
+    np.testing.assert_allclose(r.Rd_white[0], r.Rd, rtol=1e-12, atol=0)
+    assert r.R_white[0] == pytest.approx(r.R_total, rel=1e-12)
+    assert r.R_white[1] < r.R_white[0]
+    from torchsss.cli import main
+
+    out = tmp_path / "w.npz"
+    assert main(["mc", "--sigma-a", "0", "--sigma-s", "1", "--eta", "1.4", "--photons", "2000",
+                 "--white-sigma-a", "0.05,0.2", "--max-path", "200", "--out", str(out),
+                 "--quiet", "--json"]) == 0
+    import json
+
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["white_sigma_a"] == [0.05, 0.2] and len(summary["R_white"]) == 2
+    with np.load(out) as z:
+        assert z["Rd_white"].shape == (2, 100) and float(z["max_path"]) == 200.0
+    for argv, needle in ((["--white-sigma-a", "0.1,x"], "--white-sigma-a must be a comma"),
+                         (["--max-path", "10"], "--max-path caps a white run")):
+        assert main(["mc", "--sigma-a", "0", "--sigma-s", "1", "--eta", "1.4", "--photons",
+                     "100", "--out", str(tmp_path / "x.npz"), "--quiet", *argv]) == 2
+        err = capsys.readouterr().err
+        assert needle in err and err.count("\n") == 1

@@ -84,6 +84,22 @@ def run(args) -> int:
         raise CLIError(f"--workers must be >= 1; got {args.workers}")
     if args.bins < 1:
         raise CLIError(f"--bins must be >= 1; got {args.bins}")
+    white = None
+    if args.white_sigma_a is not None:
+        try:
+            white = [float(v) for v in args.white_sigma_a.split(",")]
+        except ValueError:
+            raise CLIError(f"--white-sigma-a must be a comma-separated list of absorption "
+                           f"coefficients >= 0 [mm^-1]; got {args.white_sigma_a!r}") from None
+        if not white or not all(math.isfinite(v) and v >= 0 for v in white):
+            raise CLIError(f"--white-sigma-a must be a comma-separated list of absorption "
+                           f"coefficients >= 0 [mm^-1]; got {args.white_sigma_a!r}")
+        if args.compile == "on":
+            raise CLIError("--white-sigma-a runs on the eager stepper: drop --compile on")
+    if args.max_path is not None:
+        if white is None:
+            raise CLIError("--max-path caps a white run: give --white-sigma-a too")
+        _positive("--max-path", args.max_path)
     mfp = 1.0 / (args.sigma_a + args.sigma_s * (1.0 - args.g))
     r_max = args.r_max if args.r_max is not None else 10.0 * mfp
     _positive("--r-max", r_max)
@@ -98,7 +114,8 @@ def run(args) -> int:
     kw = dict(r_edges=r_edges, theta=math.radians(args.theta_deg), xy_edges=xy, seed=args.seed,
               n_batches=args.batches, device=args.device, progress=not args.quiet,
               dtype=torch.float64 if args.dtype == "float64" else torch.float32,
-              compile=compile_, workers=args.workers)
+              compile=compile_, workers=args.workers, white_sigma_a=white,
+              max_path=args.max_path)
     if args.photons < args.batches:
         raise CLIError(f"--photons must be >= --batches ({args.batches}); got {args.photons}")
     if args.thickness is None:
@@ -119,6 +136,10 @@ def run(args) -> int:
         "absorbed": res.absorbed, "absorbed_stderr": res.absorbed_stderr,
         "energy_balance": res.energy_balance, "n_events": res.n_events, "seconds": res.seconds,
     }
+    if white is not None:
+        summary["white_sigma_a"] = white
+        summary["R_white"] = res.R_white.tolist()
+        summary["R_white_stderr"] = res.R_white_stderr.tolist()
     if args.plot:
         summary["plot"] = str(args.plot)
     if args.json:
@@ -130,6 +151,10 @@ def run(args) -> int:
             print(f"T_total    {res.T_total:.6f} +- {res.T_total_stderr:.6f}  (unscattered "
                   f"{res.T_unscattered:.6f})")
         print(f"absorbed   {res.absorbed:.6f} +- {res.absorbed_stderr:.6f}")
+        for a, r_w, se_w in zip(white or [], res.R_white if white else [],
+                                res.R_white_stderr if white else [], strict=True):
+            print(f"R_total at sigma_a + {a:g}: {r_w:.6f} +- {se_w:.6f}  (white; Rd_white in "
+                  f"the file)")
         print(f"{res.photons} photons, {res.n_events} events in {res.seconds:.1f} s "
               f"({res.photons / res.seconds:.0f} photons/s) -> {args.out}")
     return 0
@@ -175,6 +200,13 @@ def register(subparsers) -> None:
                         "minute from torch.compile's cache; off: the eager stepper, no compile)")
     p.add_argument("--workers", type=int, default=1, help="eager stepper: slot groups run in "
                    "that many threads (1; more may help an idle multi-core machine)")
+    p.add_argument("--white-sigma-a", default=None, metavar="A[,A...]",
+                   help="white Monte Carlo: also the profiles of the media with sigma_a + A for "
+                        "each A [mm^-1], from the same photons (Rd_white, R_white in the file; "
+                        "eager stepper)")
+    p.add_argument("--max-path", type=float, default=None, metavar="L",
+                   help="with --white-sigma-a: drop photons whose path reaches L [mm] (for "
+                        "--sigma-a 0, where paths have a heavy tail)")
     p.add_argument("--out", required=True, help="output profile .npz")
     p.add_argument("--plot", default=None, help="also draw R(r) with dipole models to this PNG")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

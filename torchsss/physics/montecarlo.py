@@ -1111,11 +1111,12 @@ def simulate_slab(sigma_a: float, sigma_s: float, g: float, eta: float, thicknes
                   dtype: torch.dtype = torch.float32, roulette_threshold: float = 1e-4,
                   roulette_chance: float = 0.1, progress: bool = False,
                   max_iterations: int | None = None, compile: bool | str = "auto",
-                  events_per_call: int | None = None, workers: int | None = None) -> MCResult:
+                  events_per_call: int | None = None, workers: int | None = None,
+                  white_sigma_a=None, max_path: float | None = None) -> MCResult:
     """Monte Carlo of a pencil beam entering a slab ``0 < z < thickness`` (outside index 1 on
     both sides). Arguments as :func:`simulate_halfspace`, plus ``thickness`` [mm] > 0; the
     result's ``T_total`` is the weight escaping through the bottom."""
     return _simulate("simulate_slab", sigma_a, sigma_s, g, eta, thickness, photons, r_edges,
                      theta, xy_edges, seed, n_batches, pool_size, device, dtype,
                      roulette_threshold, roulette_chance, progress, max_iterations, compile,
-                     events_per_call, workers)
+                     events_per_call, workers, white_sigma_a, max_path)
