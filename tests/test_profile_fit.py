@@ -289,6 +289,9 @@ class TestFitProfileMC:
         # g unknown: fitted too, within 0.1 of the truth, and the coefficients still close
         u = fit_profile(res.r_edges, res.Rd, res.Rd_stderr, res.eta)
         assert u.g_fitted and abs(u.g - MC_CASE["g"]) < 0.1 and u.dof == 77
+        # g's standard error from the chi-square's curvature; the coefficients' errors carry it
+        assert 0 < u.g_stderr < 0.2 and abs(u.g - MC_CASE["g"]) < 4 * u.g_stderr
+        assert u.sigma_a_stderr > f.sigma_a_stderr and np.isnan(f.g_stderr)
         assert abs(u.sigma_a / MC_CASE["sigma_a"] - 1.0) < 0.08
         assert abs(u.sigma_s_prime / MC_SP - 1.0) < 0.05
         # robin (diffusion) with its near-source cut: measured +32 % / -9 % there, +32..+36 % /

@@ -92,8 +92,12 @@ def _print_fit(args, fit, eta, out) -> None:
     g = np.atleast_1d(fit.g)
     gtxt = ""
     if args.model == "mc":
-        gtxt = (f", g {'fitted' if bool(np.atleast_1d(fit.g_fitted)[0]) else 'given'} "
-                + "/".join(f"{v:.3g}" for v in g))
+        if bool(np.atleast_1d(fit.g_fitted)[0]):
+            gse = np.atleast_1d(fit.g_stderr)
+            gtxt = ", g fitted " + "/".join(f"{v:.3g} +- {e:.2g}" for v, e in zip(g, gse,
+                                                                                 strict=True))
+        else:
+            gtxt = ", g given " + "/".join(f"{v:.3g}" for v in g)
     print(f"{args.file}: {args.model}{gtxt}, eta {eta:g}, r_min {args.r_min}")
     for c in range(sa.size):
         lab = f"channel {c}: " if sa.size > 1 else ""

@@ -97,6 +97,7 @@ MODELS = ("mc", "robin", "dipole", "better-dipole")
 # mc with g unknown: g fitted over this scan (its least chi-square), then golden-section search
 G_SCAN = np.linspace(0.0, 0.9, 7)
 G_TOL = 0.01
+G_STEP_SD = 0.03  # the step of the chi-square's curvature in g (its uncertainty)
 # auto r_min: bins inside this many transport mean free paths 1 / sigma_t' of the fit are left out
 # (scripts/bench_profile_fit.py: per model, the cut with the smallest worst-case error on 12 MC
 # media; 0.5, 1 and 2 mean free paths do worse, 2 by up to +157 % in sigma_a, +270 % in sigma_s')
@@ -131,7 +132,9 @@ class ProfileFit:
         warning: ``None``, or one line saying that the model does not describe the data
             (``chi2 / dof > CHI2_WARN``) and which ``r_min`` to try (object array for channels).
         g: mc: the HG anisotropy used (given, or fitted when ``g_fitted``); NaN for the
-            diffusion models, which do not depend on it.
+            diffusion models, which do not depend on it. g_stderr: a fitted g's standard error
+            (the profile chi-square's curvature; NaN at the table's border g = 0 or 0.9, or
+            when g is given); with g fitted the coefficients' standard errors include g's.
     """
 
     sigma_a: float | np.ndarray
@@ -150,6 +153,7 @@ class ProfileFit:
     warning: str | None | np.ndarray = None
     g: float | np.ndarray = math.nan
     g_fitted: bool | np.ndarray = False
+    g_stderr: float | np.ndarray = math.nan
 
     @property
     def reduced_chi2(self):
@@ -327,6 +331,23 @@ def _fit_one_g(r_lo, r_hi, rd, se, eta, model, max_iter, scaled, init, r_min, g)
                    (memo[g_best]["sigma_a"], memo[g_best]["sigma_s_prime"]), r_min, g_best)
     out["dof"] = out["n_bins"] - 3
     out["g"], out["g_fitted"] = float(g_best), True
+    # g's uncertainty from the curvature of the profile chi-square (the coefficients refitted at
+    # g +- G_STEP_SD): sd(g) = sqrt(2 / chi2''); the coefficients' errors then carry g's through
+    # their slopes d sigma / d g, added in quadrature to the errors at fixed g
+    lo_g = max(float(G_SCAN[0]), g_best - G_STEP_SD)
+    hi_g = min(float(G_SCAN[-1]), g_best + G_STEP_SD)
+    if hi_g - g_best > 1e-9 and g_best - lo_g > 1e-9:
+        c_lo, c_hi = chi2_at(lo_g), chi2_at(hi_g)
+        f_lo, f_hi = memo[round(lo_g, 6)], memo[round(hi_g, 6)]
+        h1, h2 = g_best - lo_g, hi_g - g_best
+        curv = 2.0 * (h1 * (c_hi - out["chi2"]) + h2 * (c_lo - out["chi2"])) / (h1 * h2 * (h1 + h2))
+        sd_g = math.sqrt(2.0 / curv) if curv > 0 else math.inf
+        out["g_stderr"] = sd_g
+        for k in ("sigma_a", "sigma_s_prime"):
+            slope = (f_hi[k] - f_lo[k]) / (hi_g - lo_g)
+            out[f"{k}_stderr"] = math.hypot(out[f"{k}_stderr"], slope * sd_g)
+    else:  # the least chi-square sits at the table's border (g = 0 or 0.9)
+        out["g_stderr"] = math.nan
     return out
 
 
