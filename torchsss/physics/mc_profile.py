@@ -86,7 +86,7 @@ def build_mc_table(paths, near_paths=(), max_rel_se: float = 0.15) -> dict:
     annuli within ``R_NEAR``.
 
     Per albedo node, ``q`` of each annulus is the log ratio of the Monte Carlo annulus average
-    to robin's (Gauss-Legendre, :func:`torchsss.physics.profile_fit.robin_rd_annulus`), placed
+    to robin's (Gauss-Legendre, :func:`torchsss.physics.robin.robin_rd_annulus`), placed
     at the annulus' geometric centre ``rho = r sigma_t'``; annuli whose relative standard error
     exceeds ``max_rel_se`` or lying beyond ``TRUST_R`` are left out; the rest is smoothed
     (:func:`_smooth`) and resampled on the common ``u`` axis, held constant beyond its ends.
@@ -266,8 +266,8 @@ def mc_rd_annulus(r_lo, r_hi, sigma_a, sigma_s_prime, eta, g, nodes: int = 8,
     ``[r_lo, r_hi)`` [mm^-2], as :func:`torchsss.physics.robin.robin_rd_annulus`."""
     from torchsss.physics.robin import annulus_average
 
-    def rd(r, sa, sp, et, fresnel):
-        return mc_rd(r, sa, sp, et, torch.as_tensor(g, dtype=r.dtype, device=r.device)[..., None]
-                     if isinstance(g, torch.Tensor) and g.ndim else g, fresnel=fresnel)
+    def rd(r, sa, sp, et, fresnel):  # g gains the quadrature axis as the coefficients do
+        return mc_rd(r, sa, sp, et, torch.as_tensor(g, dtype=r.dtype, device=r.device)[..., None],
+                     fresnel=fresnel)
 
     return annulus_average(rd, r_lo, r_hi, sigma_a, sigma_s_prime, eta, nodes, fresnel)

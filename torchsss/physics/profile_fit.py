@@ -78,7 +78,7 @@ import numpy as np
 import torch
 
 from torchsss._checks import TorchSSSValueError, check_edges
-from torchsss.physics.mc_profile import mc_rd_annulus
+from torchsss.physics.mc_profile import TABLE_REL_ERR, mc_rd_annulus
 from torchsss.physics.robin import robin_rd_annulus
 
 __all__ = [
@@ -365,8 +365,6 @@ def _fit_one(r_lo, r_hi, rd, se, eta, model, max_iter, scaled, init, r_min, g=0.
         y = torch.log(torch.as_tensor(rd[use], dtype=f64))
         s = torch.as_tensor(se[use] / rd[use], dtype=f64)  # sd of ln Rd
         if model == "mc":  # the table's own accuracy, in quadrature (module docstring)
-            from torchsss.physics.mc_profile import TABLE_REL_ERR
-
             s = torch.sqrt(s * s + TABLE_REL_ERR ** 2)
         return (torch.as_tensor(r_lo[use], dtype=f64), torch.as_tensor(r_hi[use], dtype=f64),
                 y, s)
