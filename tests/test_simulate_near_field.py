@@ -131,6 +131,37 @@ class TestHomogeneousPlate:
             assert abs(hit - 1.0) > 0.05
 
 
+class TestNearAnEdge:
+    def test_hits_past_a_voxel_from_an_edge_are_resolved(self):
+        """Hits 1-2 mm from a homogeneous plate's edge: the analytic split reaches past the
+        edge (not the plain voxel fallback) and at 0.5 mm voxels agrees with itself at 0.25 mm
+        (an independent discretization of the same problem) within 3 %; the plain voxel solve
+        at 0.5 mm is > 10 % off the same reference."""
+        mesh = builtin("plate", 16.0, n_faces=3000)
+        atlas = build_atlas(mesh, 4.0)
+        out, analytic = {}, {}
+        for h, mode in [(0.5, "analytic"), (0.25, "analytic"), (0.5, "voxel")]:
+            sim = SurfaceSimulator(VoxelGrid.from_mesh(mesh, h), _Uniform(0.02, 1.5), atlas,
+                                   near_field=mode)
+            top = np.flatnonzero(sim.normals[:, 2] > 0.9)
+            z = sim.positions[top, 2].max()
+            ts = [int(top[np.argmin(np.linalg.norm(sim.positions[top] - [8.0 - e, 0.1, z],
+                                                   axis=1))]) for e in (0.875, 1.375, 1.875)]
+            assert np.allclose(8.0 - sim.positions[ts, 0], [1.0, 1.5, 2.0])
+            if mode == "analytic":
+                analytic[h] = [sim._near_split(0, t)["analytic"] for t in ts]
+            rc = [[int(sim.valid[t]) // sim.W, int(sim.valid[t]) % sim.W] for t in ts]
+            out[(h, mode)] = sim.impulse_responses(0, rc, np.ones(3)).reshape(3, -1)
+        assert all(analytic[0.5]) and all(analytic[0.25])
+        ref = out[(0.25, "analytic")]
+
+        def err(v):
+            return np.sqrt(np.sum((v - ref) ** 2, axis=1) / np.sum(ref**2, axis=1))
+
+        assert np.all(err(out[(0.5, "analytic")]) < 0.03)
+        assert np.all(err(out[(0.5, "voxel")]) > 0.10)
+
+
 class TestHeterogeneous:
     def test_converges_faster_than_the_voxel_solve(self):
         """A veined plate: the analytic near field at 0.5 mm is within a few per cent of itself

@@ -24,12 +24,15 @@ itself (``psi = phi - w phi_0`` with the window ``w`` = 0), so the split is exac
 the smooth part is discretized. A texel within the window reads ``phi_0``'s exitance
 ``-D dphi_0/dn`` as an exact average over its footprint (Gauss-Legendre on the texel's
 parallelogram in its triangle's plane, what a camera pixel integrates) plus the remainder's
-exitance read from the faces. The split needs a voxel face plane under the hit (a flat face
-aligned with the grid: the ``plate``, the box's faces), where ``beta`` vanishes wherever the medium
-is locally uniform; a hit at an edge or on a staircased curved surface (the sphere) falls back to
-the plain voxel solve (the peak texel 10-80 % off at 0.5 mm; measured in
-tests/test_simulate_near_field.py). :meth:`SurfaceSimulator.response` of a broad illumination
-is a plain voxel solve too.
+exitance read from the faces. The split needs voxel faces on the true surface around the source
+(a flat face aligned with the grid: the ``plate``, the box's faces), where ``beta`` vanishes
+wherever the medium is locally uniform; the window reaches past an edge (there ``beta`` on the side
+faces is the smooth mismatch of ``phi_0`` that the remainder carries), so a hit one voxel or more
+from an edge is resolved (a homogeneous plate at 0.5 mm: within 3.3 % of itself at 0.125 mm for
+a hit 1 mm from the edge, 1.1 % at 1.5 mm; tests/test_simulate_near_field.py). A hit within a
+voxel of an edge, or on a staircased curved surface (the sphere), falls back to the plain voxel
+solve (the peak texel 10-80 % off at 0.5 mm). :meth:`SurfaceSimulator.response` of a broad
+illumination is a plain voxel solve too.
 
 :meth:`SurfaceSimulator.response` applies this linear operator to any ``(B, C, H, W)`` texture (the
 relighting ground truth); :meth:`SurfaceSimulator.impulse_responses` is the single-texel case the
@@ -251,14 +254,12 @@ class SurfaceSimulator:
             grad = dr[..., None] * e - dz[..., None] * n_h  # grad z = -n_h
             return phi, grad
 
-        # window: voxels within R of the hit, below its tangent plane, under surface that faces
-        # within ~25 degrees of the hit's normal (where the half-space is a good first term: on
-        # a small or strongly curved object, or past an edge, the voxels carry the rest)
+        # window: voxels within R of the hit, below its tangent plane (the split is exact
+        # algebra for any window; past an edge phi_0 is smooth, and the cells whose boundary
+        # faces turn away from the hit's keep the discrete residual below)
         cen = g.centers
         near = g.voxels_within(x_h, self.near_radius_mm)
         near = near[local(cen[near])[1] > 0.0]
-        _, k = self._texel_tree.query(cen[near])
-        near = near[self.normals[k] @ n_h > _NEAR_COS]
         w = np.zeros(g.num_voxels, bool)
         w[near] = True
         phi0 = np.zeros(g.num_voxels)
@@ -268,13 +269,13 @@ class SurfaceSimulator:
         # ... replaced by the analytic one in the cells whose six neighbours are all in the window
         nbr = g.neighbours(near)
         inner = np.all((nbr < 0) | w[np.maximum(nbr, 0)], axis=0)
-        # ... and whose boundary faces face like the hit: the analytic split needs a voxel face
-        # plane under the hit (a flat face aligned with the grid); past an edge, or on a
-        # staircased curved surface (no voxel face within 25 deg of its normal), the impulse
-        # falls back to the plain voxel solve below
+        # ... and whose boundary faces lie on the true surface (a box's faces, the hit's own or
+        # past an edge, where beta is the smooth mismatch of phi_0 that the remainder carries);
+        # a staircased curved surface (no voxel face within 25 deg of the surface normal) keeps
+        # the discrete residual, and a hit there falls back to the plain voxel solve below
         fvox = g.faces["voxel"]
         off = np.zeros(g.num_voxels, bool)
-        off[fvox[g.faces["normal"] @ n_h <= _NEAR_COS]] = True
+        off[fvox[~self._face_true]] = True
         cells = near[inner & ~off[near]]
         # the source must sit among analytic cells (within 2 voxels), or the split would count
         # it twice or not at all: else (a hit at an edge) this impulse is a plain voxel solve
@@ -333,6 +334,13 @@ class SurfaceSimulator:
         _, k = self._texel_tree.query(fc)
         x, n = self.positions[k], self.normals[k]
         return fc - np.einsum("ij,ij->i", fc - x, n)[:, None] * n
+
+    @functools.cached_property
+    def _face_true(self) -> np.ndarray:
+        """``(F,)`` bool: boundary faces whose normal is within ~25 degrees of the true surface's
+        (the nearest valid texel's): a box's faces, not a curved surface's staircase."""
+        _, k = self._texel_tree.query(self.grid.faces["center"])
+        return np.einsum("ij,ij->i", self.grid.faces["normal"], self.normals[k]) > _NEAR_COS
 
     @functools.cached_property
     def _texel_tree(self):
