@@ -278,10 +278,15 @@ class SurfaceSimulator:
         off[fvox[~self._face_true]] = True
         cells = near[inner & ~off[near]]
         # the source must sit among analytic cells (within 2 voxels), or the split would count
-        # it twice or not at all: else (a hit at an edge) this impulse is a plain voxel solve
+        # it twice or not at all; and no boundary face that turns from the hit's may lie within
+        # a voxel of the source (a hit on a crease: the other face passes through the source);
+        # else the impulse is a plain voxel solve
         x_s = x_h - n_h * z0
         around = g.voxels_within(x_s, 2.0 * h)
-        if around.size == 0 or not np.isin(around, cells).all():
+        turned = np.zeros(g.num_voxels, bool)
+        turned[fvox[g.faces["normal"] @ n_h <= _NEAR_COS]] = True
+        if (around.size == 0 or not np.isin(around, cells).all()
+                or turned[g.voxels_within(x_s, h)].any()):
             return {"rhs": self.sources(c)[:, t].toarray()[:, 0], "near_faces": np.zeros(0, int),
                     "beta": np.zeros(0), "j0_face": np.zeros(0),
                     "phi0_face_cell": np.zeros(len(g.faces["voxel"])),
@@ -339,8 +344,10 @@ class SurfaceSimulator:
     def _face_true(self) -> np.ndarray:
         """``(F,)`` bool: boundary faces whose normal is within ~25 degrees of the true surface's
         (the nearest valid texel's): a box's faces, not a curved surface's staircase."""
-        _, k = self._texel_tree.query(self.grid.faces["center"])
-        return np.einsum("ij,ij->i", self.grid.faces["normal"], self.normals[k]) > _NEAR_COS
+        # any of the 8 nearest texels: at a crease the nearest may be the other face's texel
+        _, k = self._texel_tree.query(self.grid.faces["center"], k=8)
+        dots = np.einsum("fj,fkj->fk", self.grid.faces["normal"], self.normals[k])
+        return dots.max(axis=1) > _NEAR_COS
 
     @functools.cached_property
     def _texel_tree(self):
