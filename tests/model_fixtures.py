@@ -102,12 +102,13 @@ def default_dtype(dtype):
 
 
 def make_model(geo, split=0.8, residuals=True, homogeneous=False, C=2, seed=0, scale=0.2,
-               radial_knots=8):
+               radial_knots=8, medium_mm=0.0):
     with default_dtype(DT):
-        return _make_model(geo, split, residuals, homogeneous, C, seed, scale, radial_knots)
+        return _make_model(geo, split, residuals, homogeneous, C, seed, scale, radial_knots,
+                           medium_mm)
 
 
-def _make_model(geo, split, residuals, homogeneous, C, seed, scale, radial_knots):
+def _make_model(geo, split, residuals, homogeneous, C, seed, scale, radial_knots, medium_mm):
     torch.manual_seed(seed)
     N = geo["valid_index"].numel()
     sa = torch.tensor([0.02, 0.05, 0.01][:C], dtype=DT)
@@ -115,7 +116,8 @@ def _make_model(geo, split, residuals, homogeneous, C, seed, scale, radial_knots
     prior = PhysicalPrior(sa, ssp, 1.3, N, split, homogeneous=homogeneous,
                           radial_scale_mm=0.5, radial_max_mm=10.0,
                           radial_knots=radial_knots if residuals else 0,
-                          profile=PROFILE).to(DT)
+                          profile=PROFILE, medium_mm=medium_mm, positions=geo["position"],
+                          areas=geo["area"]).to(DT)
     u, v = all_pairs_beyond(geo["vertices"], split)
     glob = GlobalTransfer(prior, geo["valid_index"], geo["texture_size"], geo["texel_vertices"],
                           geo["texel_weights"], geo["area"], geo["vertices"], u, v,
@@ -142,6 +144,25 @@ def delta_textures(model, texel, channel):
 
 
 # -- naive references ----------------------------------------------------------------------------
+
+
+def naive_medium_logs(prior, pos, area):
+    """``(log <sigma_a>, log <sigma_s'>)`` by a double loop over texel pairs: the Gaussian of
+    width ``medium_mm`` (cut at 3 widths), area-weighted, arithmetic in sigma; ``None`` when the
+    prior has no medium average."""
+    if prior.medium_op is None:
+        return None
+    w = prior.medium_mm
+    la, ls = (t.detach().numpy() for t in prior.texel_log_params())
+    N = la.shape[1]
+    G = np.zeros((N, N))
+    for x in range(N):
+        for y in range(N):
+            d = float(np.linalg.norm(pos[x] - pos[y]))
+            if d <= 3.0 * w:
+                G[x, y] = math.exp(-0.5 * (d / w) ** 2) * area[y]
+    G /= G.sum(1, keepdims=True)
+    return np.log(np.exp(la) @ G.T), np.log(np.exp(ls) @ G.T)
 
 
 def naive_radial(prior, d, c):
@@ -183,6 +204,7 @@ def naive_local(model, E):
     gl = list(zip(xg, wg, strict=True))
     nodes = [(0.5 * xa, 0.5 * xb, 0.25 * wa * wb) for xa, wa in gl for xb, wb in gl]
     res = None if loc.texel_residual is None else loc.texel_residual.detach().numpy()
+    med = naive_medium_logs(prior, pos, area)
     for t in range(loc.n_texels):
         for j in range(k * k):
             s = table[t, j]
@@ -195,9 +217,10 @@ def naive_local(model, E):
             nrm = max(math.hypot(dy, dx), 1.0)
             cphi, sphi = dx / nrm, dy / nrm
             h = math.sqrt(area[s])
+            ma, ms = (la, ls) if med is None or d < prior.medium_mm else med
             for c in range(prior.channels):
-                sa = math.exp(0.5 * (la[c, t] + la[c, s]))
-                ssp = math.exp(0.5 * (ls[c, t] + ls[c, s]))
+                sa = math.exp(0.5 * (ma[c, t] + ma[c, s]))
+                ssp = math.exp(0.5 * (ms[c, t] + ms[c, s]))
                 if abs(dy) <= 1 and abs(dx) <= 1:
                     w = sum(wi * rd(math.sqrt(max(d * d + 2 * d * h * (ai * cphi + bi * sphi)
                                                   + h * h * (ai * ai + bi * bi), 0.0)), sa, ssp,
@@ -219,18 +242,23 @@ def naive_global(model, E):
             P[t, g.texel_vertices[t, m]] += float(g.texel_weights[t, m])
     la, ls = (t.detach().numpy() for t in prior.texel_log_params())
     area = g.texel_area.numpy()
+    med = naive_medium_logs(prior, model.local.position.numpy(), model.local.area.numpy())
     wsum = (P * area[:, None]).sum(0)
     eta = float(prior.eta())
     verts = g.vertices.numpy()
     Ev = E.flatten(2)[:, :, g.valid_index].detach().numpy()
     out = np.zeros_like(Ev)
     for c in range(C):
-        lav = (P * area[:, None] * la[c][:, None]).sum(0) / wsum
-        lsv = (P * area[:, None] * ls[c][:, None]).sum(0) / wsum
+        def at_vertices(m, c=c):
+            return (P * area[:, None] * m[c][:, None]).sum(0) / wsum
+
+        ends = at_vertices(la), at_vertices(ls)
+        medium = ends if med is None else (at_vertices(med[0]), at_vertices(med[1]))
         T = np.zeros((V, V))
         for p in range(g.n_pairs):
             u, v = int(g.pair_u[p]), int(g.pair_v[p])
             d = float(np.linalg.norm(verts[u] - verts[v]))
+            lav, lsv = ends if med is None or d < prior.medium_mm else medium
             val = rd(d, math.exp(0.5 * (lav[u] + lav[v])), math.exp(0.5 * (lsv[u] + lsv[v])), eta,
                      prior.profile)
             lr = naive_radial(prior, d, c)

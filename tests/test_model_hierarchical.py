@@ -52,6 +52,30 @@ class TestHierarchicalTransfer:
             phys.prior.log_sigma_s_prime.copy_(model.prior.log_sigma_s_prime)
         assert torch.equal(phys(E), model(E))
 
+    @pytest.mark.parametrize("medium_mm", [0.6, 1.4])
+    def test_medium_average_against_loops(self, medium_mm):
+        """``medium_mm``: pairs at least that far apart take the maps averaged over the medium
+        (a double loop over texels in the reference), in both terms and on both paths."""
+        geo = plane_geometry(H=6, W=8, k=5, two_charts=True)
+        model = make_model(geo, split=1.01, medium_mm=medium_mm)
+        E = torch.rand(2, 2, *model.texture_size, dtype=DT)
+        got = model(E).flatten(2)[:, :, model.valid_index].detach().numpy()
+        assert np.allclose(got, naive_local(model, E) + naive_global(model, E), rtol=1e-10)
+        texel, channel = torch.tensor([0, 20, 47]), torch.tensor([0, 1, 1])
+        fast = model.impulse_response(texel, channel)
+        slow = model(delta_textures(model, texel, channel))
+        slow = slow.flatten(2)[torch.arange(3), channel][:, model.valid_index]
+        assert torch.allclose(fast, slow, rtol=1e-12, atol=1e-15)
+        # ... and the average changes the response (veins differ from the ends' mean) ...
+        plain = make_model(geo, split=1.01)
+        assert not np.allclose(plain(E).detach().numpy(), model(E).detach().numpy(), rtol=1e-3)
+        # ... except on homogeneous maps, where the medium is the ends' medium
+        with torch.no_grad():
+            for m in (model, plain):
+                m.prior.log_sigma_a.fill_(-3.0)
+                m.prior.log_sigma_s_prime.fill_(0.2)
+        assert torch.allclose(plain(E), model(E), rtol=1e-12)
+
     def test_split_radius_in_one_place(self):
         geo = plane_geometry()
         m = make_model(geo, split=0.8)

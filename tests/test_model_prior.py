@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from model_fixtures import DT, naive_radial, rd
+from model_fixtures import DT, default_dtype, naive_radial, rd
 
 from torchsss.model import PhysicalPrior, footprint_rd
 from torchsss.physics import dipole
@@ -142,6 +142,31 @@ class TestPhysicalPrior:
                                         (p.radial, p.log_sigma_a))
         assert torch.autograd.gradcheck(lambda k, ls: p.radial_log(d), (p.radial,
                                                                         p.log_sigma_s_prime))
+
+    def test_medium_average_gradcheck_and_rows(self):
+        """The medium average ``log(B exp(m))``: rows of ``B`` sum to 1, constants stay, and its
+        gradient in the log maps passes gradcheck (float64)."""
+        g = torch.Generator().manual_seed(4)
+        pos = torch.rand(30, 3, generator=g, dtype=DT) * 3.0
+        with default_dtype(DT):
+            p = PhysicalPrior(torch.full((2, 30), 0.02), torch.full((2, 30), 1.0), 1.4, 30, 1.0,
+                              medium_mm=0.8, positions=pos, areas=torch.rand(30, dtype=DT) + 0.5)
+        B = p.medium_op.to_dense()
+        torch.testing.assert_close(B.sum(1), torch.ones(30, dtype=DT), rtol=1e-12, atol=0)
+        assert (B > 0).sum() < 30 * 30  # cut at 3 widths: a sparse operator
+        torch.testing.assert_close(p.medium_log_params()[0], p.log_sigma_a, rtol=1e-12, atol=0)
+        with torch.no_grad():
+            p.log_sigma_a.copy_(torch.randn(2, 30, generator=g, dtype=DT) - 3.0)
+        assert torch.autograd.gradcheck(lambda la: p.medium_log_params()[0], (p.log_sigma_a,))
+
+    def test_medium_errors(self):
+        args = (torch.tensor([0.1]), torch.tensor([1.0]), 1.3, 5, 1.0)
+        with pytest.raises(ValueError, match=r"medium_mm must be >= 0; got -1"):
+            PhysicalPrior(*args, medium_mm=-1.0, positions=torch.zeros(5, 3))
+        with pytest.raises(ValueError, match=r"medium_mm > 0 needs the texel positions"):
+            PhysicalPrior(*args, medium_mm=1.0)
+        # homogeneous: nothing to average, no operator
+        assert PhysicalPrior(*args, homogeneous=True, medium_mm=1.0).medium_op is None
 
     def test_radial_energy_choice(self):
         with pytest.raises(ValueError, match=r"radial_energy must be one of \['preserve', "

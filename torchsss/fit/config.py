@@ -103,7 +103,10 @@ class ModelConfig:
     of the split radius. ``radial_energy``: ``preserve`` (default) or ``free``: whether the
     learned radial correction may change the profile's total energy (``PhysicalPrior``; free, it
     raised the demo sphere's relight error from 0.150 to 0.178 while it lowered the impulses'
-    0.2565 -> 0.2402; preserving, relight 0.151 and impulses 0.2421).
+    0.2565 -> 0.2402; preserving, relight 0.151 and impulses 0.2421). ``medium_mm``: pairs at
+    least this far apart [mm] take the coefficients averaged over the medium around each end
+    (a Gaussian of this width over the texels, arithmetic in sigma: veins raise the absorption
+    light sees on its way; ``PhysicalPrior``); 0 keeps the two ends' geometric mean.
     """
 
     material: str = "marble"
@@ -126,6 +129,7 @@ class ModelConfig:
     footprint_samples: int = 4
     profile: str = "auto"
     radial_energy: str = "preserve"
+    medium_mm: float = 0.0
     learn_eta: bool = True
     init: str = "homogeneous"
     prior: str = "local"
@@ -396,6 +400,9 @@ def _validate(cfg: FitConfig, source: str) -> None:
         bad("optim.lr_final_fraction", "lie in (0, 1]", o.lr_final_fraction)
     if m.handoff not in ("split", "exact"):
         bad("model.handoff", "be one of ['split', 'exact']", m.handoff)
+    if not (isinstance(m.medium_mm, (int, float)) and not isinstance(m.medium_mm, bool)
+            and math.isfinite(m.medium_mm) and m.medium_mm >= 0):
+        bad("model.medium_mm", "be a number >= 0 [mm]", m.medium_mm)
     if m.radial_energy not in RADIAL_ENERGY:
         bad("model.radial_energy", f"be one of {list(RADIAL_ENERGY)}", m.radial_energy)
     if m.prior not in PRIORS:

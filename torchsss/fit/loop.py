@@ -385,6 +385,7 @@ def build_model(atlas, config: FitConfig, channels: int, physics: str | None = N
         profile=resolve_profile(m.profile, physics),
         handoff=m.handoff,
         radial_energy=m.radial_energy,
+        medium_mm=float(m.medium_mm),
     )
     if not m.learn_eta:
         model.prior.log_eta_minus_1.requires_grad_(False)

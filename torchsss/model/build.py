@@ -99,6 +99,7 @@ def build_transfer(
     max_pairs: int | None = None,
     profile: str = "robin",
     radial_energy: str = "preserve",
+    medium_mm: float = 0.0,
     handoff: str = "exact",
     far_energy: float | None = None,
 ) -> HierarchicalTransfer:
@@ -127,6 +128,8 @@ def build_transfer(
         profile: the prior's radial profile (``torchsss.physics.profiles.PROFILES``).
         radial_energy: ``preserve`` (default) or ``free``: may the radial correction change the
             profile's total energy (``PhysicalPrior``).
+        medium_mm: pairs at least this far apart [mm] take the maps averaged over the medium
+            around each end (``PhysicalPrior``); 0: the ends' geometric mean everywhere.
         handoff: ``exact`` (default): the global pattern holds every vertex pair and the local
             kernels give back its share inside their window (``HierarchicalTransfer``); ``split``:
             the pattern drops the pairs within the split radius (the global term is then up to
@@ -183,6 +186,7 @@ def build_transfer(
         sigma_a, sigma_s_prime, eta, N, split_radius_mm,
         homogeneous=homogeneous, radial_scale_mm=pitch, radial_max_mm=far_radius_mm,
         radial_knots=radial_knots, profile=profile, radial_energy=radial_energy,
+        medium_mm=medium_mm, positions=geo["position"], areas=geo["area"],
     )
     glob = GlobalTransfer(
         prior, geo["valid_index"], geo["texture_size"], geo["texel_vertices"],

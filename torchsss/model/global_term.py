@@ -195,12 +195,13 @@ class GlobalTransfer(TexelSpace):
     def n_pairs(self) -> int:
         return int(self.pair_u.numel())
 
-    def vertex_log_params(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Area-weighted (``Q``) log-averages of the texel maps at the vertices, each ``(C, V)``.
+    def vertex_log_params(self, medium: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """Area-weighted (``Q``) log-averages of the texel maps at the vertices, each ``(C, V)``
+        (``medium``: of the prior's medium-averaged maps, ``PhysicalPrior.medium_log_params``).
 
         A vertex no texel maps to takes the mean over the texels.
         """
-        la, ls = self.prior.texel_log_params()
+        la, ls = self.prior.medium_log_params() if medium else self.prior.texel_log_params()
         C = la.shape[0]
         idx = self.texel_vertices.reshape(1, -1).expand(C, -1)
         vw = self._vertex_weight
@@ -216,11 +217,16 @@ class GlobalTransfer(TexelSpace):
 
     def values(self) -> torch.Tensor:
         """``T`` for every stored pair, ``(C, P)`` [mm^-2 per unit vertex flux]."""
-        la_v, ls_v = self.vertex_log_params()
         u, v = self.pair_u, self.pair_v
-        # Geometric mean of the two ends' coefficients keeps T(u, v) = T(v, u).
-        la = 0.5 * (la_v.index_select(1, u) + la_v.index_select(1, v))
-        ls = 0.5 * (ls_v.index_select(1, u) + ls_v.index_select(1, v))
+
+        def pair_mean(medium):
+            # Geometric mean of the two ends' coefficients keeps T(u, v) = T(v, u).
+            return (0.5 * (m.index_select(1, u) + m.index_select(1, v))
+                    for m in self.vertex_log_params(medium))
+
+        la, ls = pair_mean(False)
+        if self.prior.medium_op is not None:
+            la, ls = self.prior.pair_log_params(self.pair_dist, la, ls, *pair_mean(True))
         rd = self.prior.rd(self.pair_dist, la.exp(), ls.exp())
         logres = self.prior.radial_log(self.pair_dist)
         if self.vertex_residual is not None:
@@ -233,14 +239,18 @@ class GlobalTransfer(TexelSpace):
     def values_at(self, pair: torch.Tensor, channel: torch.Tensor) -> torch.Tensor:
         """``T[channel, pair]`` elementwise for long tensors of one shape (same arithmetic as
         ``values()``, computed only where asked)."""
-        la_v, ls_v = self.vertex_log_params()
         V = self.n_vertices
         fu = channel * V + self.pair_u.index_select(0, pair)
         fv = channel * V + self.pair_v.index_select(0, pair)
-        la_f, ls_f = la_v.reshape(-1), ls_v.reshape(-1)
-        la = 0.5 * (la_f.index_select(0, fu) + la_f.index_select(0, fv))
-        ls = 0.5 * (ls_f.index_select(0, fu) + ls_f.index_select(0, fv))
         d = self.pair_dist.index_select(0, pair)
+
+        def pair_mean(medium):
+            return (0.5 * (m.reshape(-1).index_select(0, fu) + m.reshape(-1).index_select(0, fv))
+                    for m in self.vertex_log_params(medium))
+
+        la, ls = pair_mean(False)
+        if self.prior.medium_op is not None:
+            la, ls = self.prior.pair_log_params(d, la, ls, *pair_mean(True))
         rd = self.prior.rd(d, la.exp(), ls.exp())
         logres = self.prior.radial_log(d, channel)
         if self.vertex_residual is not None:

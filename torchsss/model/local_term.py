@@ -169,12 +169,10 @@ class LocalTransfer(TexelSpace):
         ptr[1:] = torch.cumsum(torch.bincount(s_all, minlength=N), 0)
         self.register_buffer("inv_ptr", ptr, persistent=False)
 
-    def _entry_values(self, la_t, ls_t, la_s, ls_s, d, h, j, channel, flat_ctj, ft, fs):
-        """Kernel values for entries given elementwise (``flat_ctj`` indexes the flattened
-        ``(C, N, k*k)`` residual, ``ft``/``fs`` the flattened ``(C, N)`` exit/entry texel); the
-        3x3 slots use the footprint rule."""
-        la = 0.5 * (la_t + la_s)
-        ls = 0.5 * (ls_t + ls_s)
+    def _entry_values(self, la, ls, d, h, j, channel, flat_ctj, ft, fs):
+        """Kernel values for entries given elementwise (``la, ls`` the pairs' log coefficients,
+        ``flat_ctj`` indexes the flattened ``(C, N, k*k)`` residual, ``ft``/``fs`` the flattened
+        ``(C, N)`` exit/entry texel); the 3x3 slots use the footprint rule."""
         fp = self.fp_slot.index_select(0, j)
         center = self.prior.rd(d, la.exp(), ls.exp())
         foot = self.prior.footprint_rd(
@@ -211,16 +209,21 @@ class LocalTransfer(TexelSpace):
 
     def _weights_rows(self, a: int, b: int) -> torch.Tensor:
         """``weights()[:, a:b]``: the kernels of the valid texels ``a .. b-1``."""
-        la, ls = self.prior.texel_log_params()
-        C, N = la.shape
+        C = self.prior.channels
         n = b - a
         K2 = self.kernel_size**2
         nbc = self.table[a:b].clamp(min=0).reshape(-1)
         dist = self.dist[a:b]
-        la_s = la.index_select(1, nbc).reshape(C, n, K2)
-        ls_s = ls.index_select(1, nbc).reshape(C, n, K2)
-        la_p = 0.5 * (la[:, a:b, None] + la_s)
-        ls_p = 0.5 * (ls[:, a:b, None] + ls_s)
+
+        def pair_mean(la, ls):
+            """The geometric mean of each entry's two ends, ``(C, n, K2)`` each."""
+            return (0.5 * (m[:, a:b, None] + m.index_select(1, nbc).reshape(C, n, K2))
+                    for m in (la, ls))
+
+        la_p, ls_p = pair_mean(*self.prior.texel_log_params())
+        if self.prior.medium_op is not None:
+            la_p, ls_p = self.prior.pair_log_params(
+                dist, la_p, ls_p, *pair_mean(*self.prior.medium_log_params()))
         # Centre rule everywhere, then the footprint average on the innermost 3x3 slots.
         val = self.prior.rd(dist, la_p.exp(), ls_p.exp())
         fj = self.fp_j
@@ -282,13 +285,21 @@ class LocalTransfer(TexelSpace):
         n, N = texel.shape[0], self.n_texels
         rep, t, j = self.source_entries(texel)
         c, s = channel.index_select(0, rep), texel.index_select(0, rep)
-        la, ls = (m.reshape(-1) for m in self.prior.texel_log_params())
         ft, fs, tj = c * N + t, c * N + s, t * self.kernel_size**2 + j
+        d = self.dist.reshape(-1).index_select(0, tj)
+
+        def pair_mean(la, ls):
+            """The geometric mean of each entry's two ends."""
+            return (0.5 * (m.reshape(-1).index_select(0, ft) + m.reshape(-1).index_select(0, fs))
+                    for m in (la, ls))
+
+        la, ls = pair_mean(*self.prior.texel_log_params())
+        if self.prior.medium_op is not None:
+            la, ls = self.prior.pair_log_params(d, la, ls,
+                                                *pair_mean(*self.prior.medium_log_params()))
         val = self._entry_values(
-            la.index_select(0, ft), ls.index_select(0, ft), la.index_select(0, fs),
-            ls.index_select(0, fs), self.dist.reshape(-1).index_select(0, tj),
-            self.h_src.reshape(-1).index_select(0, tj), j, c, ft * self.kernel_size**2 + j,
-            ft, fs,
+            la, ls, d, self.h_src.reshape(-1).index_select(0, tj), j, c,
+            ft * self.kernel_size**2 + j, ft, fs,
         )
         out = val.new_zeros(n * N).scatter_add(0, rep * N + t, val)
         return out.reshape(n, N)

@@ -10,6 +10,13 @@
   The radial profile ``R_d`` is a choice (``profile``, one of
   :data:`torchsss.physics.profiles.PROFILES`): the exact Robin half-space solution by default
   (what diffusion-simulated data obey; the classical dipole is 2x high at the source).
+- The medium a pair sees (``medium_mm``): the profile of a pair of texels at distance ``d``
+  takes the geometric mean of its two ends' coefficients; with ``medium_mm = w > 0`` a pair
+  with ``d >= w`` takes them from the maps averaged over the medium around each end,
+  ``<sigma>(x) = sum_y G_w(x - y) A_y sigma(y) / sum_y G_w(x - y) A_y`` (Gaussian of width ``w``
+  [mm] over the texels' 3-D positions, area weights ``A_y``): absorption enters the diffusion
+  equation linearly, so light that travels past the hit's neighbourhood sees the arithmetic
+  mean of ``sigma_a`` around its path, which veins raise far above the ends' values.
 - ``footprint_rd``: the mean of a profile ``R_d`` over a square source texel (Gauss-Legendre
   product rule), the rule the local term uses on its innermost 3x3 slots.
 
@@ -25,6 +32,7 @@ import torch
 from torch import nn
 
 from torchsss._checks import TorchSSSValueError, check_positive
+from torchsss.physics.diffusion import _sparse_csr
 from torchsss.physics.profiles import parse_profile, profile_rd
 
 __all__ = ["PhysicalPrior", "footprint_rd", "RADIAL_ENERGY"]
@@ -99,6 +107,10 @@ class PhysicalPrior(nn.Module):
             reshapes the profile and leaves its total diffuse reflectance to the coefficients
             (the near field, which the impulses weigh most, cannot then raise or lower the far
             field and with it what a broad light sees); ``"free"``: ``g_c`` as it is.
+        medium_mm: width ``w`` [mm] of the medium average (module docstring); 0 (default) keeps
+            the two ends' geometric mean at every distance. Needs ``positions``.
+        positions, areas: ``(N, 3)`` texel positions [mm] and ``(N,)`` areas [mm^2] (the
+            medium average's support; ignored when ``medium_mm = 0``).
     """
 
     def __init__(
@@ -115,6 +127,9 @@ class PhysicalPrior(nn.Module):
         radial_knots: int = 24,
         profile: str = "robin",
         radial_energy: str = "preserve",
+        medium_mm: float = 0.0,
+        positions=None,
+        areas=None,
     ):
         super().__init__()
         fn = "PhysicalPrior"
@@ -137,8 +152,11 @@ class PhysicalPrior(nn.Module):
         if radial_energy not in RADIAL_ENERGY:
             raise TorchSSSValueError(f"{fn}(): radial_energy must be one of "
                                      f"{list(RADIAL_ENERGY)}; got {radial_energy!r}")
+        if not (math.isfinite(float(medium_mm)) and float(medium_mm) >= 0.0):
+            raise TorchSSSValueError(f"{fn}(): medium_mm must be >= 0; got {medium_mm}")
         self.channels = int(sa.shape[0])
         self.n_texels = int(n_texels)
+        self.medium_mm = float(medium_mm)
         self.homogeneous = bool(homogeneous)
         self.split_radius_mm = float(split_radius_mm)
         self.radial_scale_mm = float(radial_scale_mm)
@@ -170,12 +188,36 @@ class PhysicalPrior(nn.Module):
         dt = torch.get_default_dtype()
         self.register_buffer("energy_r", r.to(dt), persistent=False)
         self.register_buffer("energy_w", (2.0 * math.pi * r * dr).to(dt), persistent=False)
+        op = None
+        if self.medium_mm > 0.0 and not self.homogeneous:
+            if positions is None:
+                raise TorchSSSValueError(f"{fn}(): medium_mm > 0 needs the texel positions")
+            op = _medium_operator(positions, areas, self.medium_mm)
+        self.register_buffer("medium_op", op, persistent=False)
 
     # -- physical values ---------------------------------------------------------------------
     def texel_log_params(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(log sigma_a, log sigma_s')`` per channel and valid texel, each ``(C, N)``."""
         shape = (self.channels, self.n_texels)
         return self.log_sigma_a.expand(shape), self.log_sigma_s_prime.expand(shape)
+
+    def medium_log_params(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(log <sigma_a>, log <sigma_s'>)``, each ``(C, N)``: the maps averaged over the
+        medium around each texel (module docstring); the maps themselves when ``medium_mm = 0``
+        or homogeneous."""
+        la, ls = self.texel_log_params()
+        if self.medium_op is None:
+            return la, ls
+        B = self.medium_op.to(la.dtype)
+        return tuple(torch.sparse.mm(B, m.exp().t()).t().log() for m in (la, ls))
+
+    def pair_log_params(self, d, la_end, ls_end, la_med, ls_med):
+        """The log coefficients of pairs at distance ``d`` [mm] (elementwise): the ends' mean
+        ``la_end, ls_end`` within ``medium_mm``, the medium's ``la_med, ls_med`` beyond."""
+        if self.medium_op is None:
+            return la_end, ls_end
+        far = d >= self.medium_mm
+        return torch.where(far, la_med, la_end), torch.where(far, ls_med, ls_end)
 
     def sigma_a(self) -> torch.Tensor:
         """``(C, N)`` absorption map [mm^-1]."""
@@ -268,6 +310,30 @@ class PhysicalPrior(nn.Module):
             f"sigma_s_prime~{[round(v, 4) for v in ssp.mean(1).tolist()]} mm^-1, "
             f"eta={float(self.eta().detach()):.4f}, split_radius={self.split_radius_mm:g} mm, "
             f"radial_knots={self.radial_knots}, radial_energy={self.radial_energy}, "
-            f"profile={self.profile}"
+            f"profile={self.profile}, medium_mm={self.medium_mm:g}"
         )
+
+
+def _medium_operator(positions, areas, width_mm: float) -> torch.Tensor:
+    """``(N, N)`` sparse CSR, rows summing to 1: ``B_xy = G(x - y) A_y / sum_y G(x - y) A_y``,
+    ``G`` the Gaussian of standard deviation ``width_mm`` cut at 3 widths (scipy's k-d tree finds
+    the pairs)."""
+    from scipy.spatial import cKDTree
+
+    P = np.asarray(torch.as_tensor(positions).detach().cpu(), np.float64)
+    n = P.shape[0]
+    A = (np.ones(n) if areas is None
+         else np.asarray(torch.as_tensor(areas).detach().cpu(), np.float64).reshape(-1))
+    tree = cKDTree(P)
+    M = tree.sparse_distance_matrix(tree, 3.0 * width_mm, output_type="coo_matrix")
+    off = M.row != M.col  # the diagonal once, whether or not the tree stored it
+    row = np.concatenate([M.row[off], np.arange(n)])
+    col = np.concatenate([M.col[off], np.arange(n)])
+    dist = np.concatenate([M.data[off], np.zeros(n)])
+    w = np.exp(-0.5 * (dist / width_mm) ** 2) * A[col]
+    w /= np.bincount(row, weights=w, minlength=n)[row]
+    order = np.lexsort((col, row))
+    crow = np.concatenate([[0], np.cumsum(np.bincount(row, minlength=n))])
+    return _sparse_csr(torch.as_tensor(crow), torch.as_tensor(col[order]),
+                       torch.as_tensor(w[order], dtype=torch.get_default_dtype()), (n, n))
 
