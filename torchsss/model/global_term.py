@@ -225,7 +225,7 @@ class GlobalTransfer(TexelSpace):
                     for m in self.vertex_log_params(medium))
 
         la, ls = pair_mean(False)
-        if self.prior.medium_op is not None:
+        if self.prior.medium_row is not None:
             la, ls = self.prior.pair_log_params(self.pair_dist, la, ls, *pair_mean(True))
         rd = self.prior.rd(self.pair_dist, la.exp(), ls.exp())
         logres = self.prior.radial_log(self.pair_dist)
@@ -249,7 +249,7 @@ class GlobalTransfer(TexelSpace):
                     for m in self.vertex_log_params(medium))
 
         la, ls = pair_mean(False)
-        if self.prior.medium_op is not None:
+        if self.prior.medium_row is not None:
             la, ls = self.prior.pair_log_params(d, la, ls, *pair_mean(True))
         rd = self.prior.rd(d, la.exp(), ls.exp())
         logres = self.prior.radial_log(d, channel)

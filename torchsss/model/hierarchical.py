@@ -234,9 +234,10 @@ class HierarchicalTransfer(nn.Module):
         check_texture("HierarchicalTransfer.forward", E, self.channels, self.texture_size)
         B, C, H, W = E.shape
         Ev = E.flatten(2).index_select(2, self.valid_index)
-        T, rho = self.global_.values(), self.modulation.rho()
-        far = self.global_.apply_valid(Ev, T) * rho
-        out = self.local.apply(E, self.local_weights(T, rho)).flatten(2)
+        with self.prior.shared_medium():
+            T, rho = self.global_.values(), self.modulation.rho()
+            far = self.global_.apply_valid(Ev, T) * rho
+            out = self.local.apply(E, self.local_weights(T, rho)).flatten(2)
         idx = self.valid_index.reshape(1, 1, -1).expand(B, C, -1)
         return out.scatter_add(2, idx, far).reshape(B, C, H, W)
 
@@ -261,12 +262,13 @@ class HierarchicalTransfer(nn.Module):
                 "HierarchicalTransfer.impulse_response(): channel must lie in "
                 f"[0, {self.channels - 1}]"
             )
-        far = self.global_.impulse_response(texel, channel)
-        rho_all = self.modulation.rho()
-        out = far * rho_all[channel] + self.local.impulse_response(texel, channel)
-        if self.handoff == "exact":
-            idx, h = self._handoff_impulse(texel, channel, rho_all)
-            out = out.reshape(-1).index_add(0, idx, h).reshape(out.shape)
+        with self.prior.shared_medium():
+            far = self.global_.impulse_response(texel, channel)
+            rho_all = self.modulation.rho()
+            out = far * rho_all[channel] + self.local.impulse_response(texel, channel)
+            if self.handoff == "exact":
+                idx, h = self._handoff_impulse(texel, channel, rho_all)
+                out = out.reshape(-1).index_add(0, idx, h).reshape(out.shape)
         return out
 
     def residual_parameters(self) -> list[nn.Parameter]:

@@ -221,7 +221,7 @@ class LocalTransfer(TexelSpace):
                     for m in (la, ls))
 
         la_p, ls_p = pair_mean(*self.prior.texel_log_params())
-        if self.prior.medium_op is not None:
+        if self.prior.medium_row is not None:
             la_p, ls_p = self.prior.pair_log_params(
                 dist, la_p, ls_p, *pair_mean(*self.prior.medium_log_params()))
         # Centre rule everywhere, then the footprint average on the innermost 3x3 slots.
@@ -294,7 +294,7 @@ class LocalTransfer(TexelSpace):
                     for m in (la, ls))
 
         la, ls = pair_mean(*self.prior.texel_log_params())
-        if self.prior.medium_op is not None:
+        if self.prior.medium_row is not None:
             la, ls = self.prior.pair_log_params(d, la, ls,
                                                 *pair_mean(*self.prior.medium_log_params()))
         val = self._entry_values(

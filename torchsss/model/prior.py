@@ -25,14 +25,15 @@ Imports only ``torchsss._checks`` and ``torchsss.physics``; never fit, deploy or
 
 from __future__ import annotations
 
+import contextlib
 import math
+import warnings
 
 import numpy as np
 import torch
 from torch import nn
 
 from torchsss._checks import TorchSSSValueError, check_positive
-from torchsss.physics.diffusion import _sparse_csr
 from torchsss.physics.profiles import parse_profile, profile_rd
 
 __all__ = ["PhysicalPrior", "footprint_rd", "RADIAL_ENERGY"]
@@ -188,12 +189,17 @@ class PhysicalPrior(nn.Module):
         dt = torch.get_default_dtype()
         self.register_buffer("energy_r", r.to(dt), persistent=False)
         self.register_buffer("energy_w", (2.0 * math.pi * r * dr).to(dt), persistent=False)
-        op = None
+        op = (None, None, None)
         if self.medium_mm > 0.0 and not self.homogeneous:
             if positions is None:
                 raise TorchSSSValueError(f"{fn}(): medium_mm > 0 needs the texel positions")
             op = _medium_operator(positions, areas, self.medium_mm)
-        self.register_buffer("medium_op", op, persistent=False)
+        # the average as (row, col, weight) triplets; products by CSR copies of B and B^T
+        # (20x faster than a gather and index_add on the CPU, 5 ms for 2.4M entries x 6 maps)
+        for name, t in zip(("medium_row", "medium_col", "medium_w"), op, strict=True):
+            self.register_buffer(name, t, persistent=False)
+        self._medium_csr = None
+        self._medium_cache = None
 
     # -- physical values ---------------------------------------------------------------------
     def texel_log_params(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -206,15 +212,49 @@ class PhysicalPrior(nn.Module):
         medium around each texel (module docstring); the maps themselves when ``medium_mm = 0``
         or homogeneous."""
         la, ls = self.texel_log_params()
-        if self.medium_op is None:
+        if self.medium_row is None:
             return la, ls
-        B = self.medium_op.to(la.dtype)
-        return tuple(torch.sparse.mm(B, m.exp().t()).t().log() for m in (la, ls))
+        if self._medium_cache is not None:
+            if self._medium_cache[0] is None:
+                self._medium_cache[0] = self._medium_average(la, ls)
+            return self._medium_cache[0]
+        return self._medium_average(la, ls)
+
+    @contextlib.contextmanager
+    def shared_medium(self):
+        """Within the block, :meth:`medium_log_params` computes the average once and returns
+        it to every caller (one model evaluation: the local term, ``T`` and the handoff)."""
+        outer = self._medium_cache
+        self._medium_cache = [None] if outer is None else outer
+        try:
+            yield
+        finally:
+            self._medium_cache = outer
+
+    def _medium_average(self, la, ls):
+        key = (self.medium_w.dtype, self.medium_w.device)
+        if self._medium_csr is None or self._medium_csr[0] != key:
+            n = self.n_texels
+            B = _csr(self.medium_row, self.medium_col, self.medium_w, n)
+            Bt = _csr(self.medium_col, self.medium_row, self.medium_w, n)
+            self._medium_csr = (key, B, Bt)
+        _, B, Bt = self._medium_csr
+        both = torch.cat([la, ls]).exp().to(B.dtype)
+        avg = _SparseRows.apply(both, B, Bt).log().to(la.dtype)
+        return avg[: la.shape[0]], avg[la.shape[0]:]
+
+    @property
+    def medium_op(self):
+        """The medium average as an ``(N, N)`` sparse COO tensor (``None`` without one)."""
+        if self.medium_row is None:
+            return None
+        return torch.sparse_coo_tensor(torch.stack([self.medium_row, self.medium_col]),
+                                       self.medium_w, (self.n_texels, self.n_texels))
 
     def pair_log_params(self, d, la_end, ls_end, la_med, ls_med):
         """The log coefficients of pairs at distance ``d`` [mm] (elementwise): the ends' mean
         ``la_end, ls_end`` within ``medium_mm``, the medium's ``la_med, ls_med`` beyond."""
-        if self.medium_op is None:
+        if self.medium_row is None:
             return la_end, ls_end
         far = d >= self.medium_mm
         return torch.where(far, la_med, la_end), torch.where(far, ls_med, ls_end)
@@ -314,8 +354,32 @@ class PhysicalPrior(nn.Module):
         )
 
 
-def _medium_operator(positions, areas, width_mm: float) -> torch.Tensor:
-    """``(N, N)`` sparse CSR, rows summing to 1: ``B_xy = G(x - y) A_y / sum_y G(x - y) A_y``,
+def _csr(row, col, w, n: int) -> torch.Tensor:
+    """``(n, n)`` CSR of the triplets (any order)."""
+    order = torch.argsort(row * n + col)
+    crow = torch.zeros(n + 1, dtype=torch.long, device=row.device)
+    crow[1:] = torch.bincount(row, minlength=n).cumsum(0)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+        return torch.sparse_csr_tensor(crow, col[order], w[order], (n, n),
+                                       check_invariants=False)
+
+
+class _SparseRows(torch.autograd.Function):
+    """``X B^T`` for maps ``X (M, N)`` (each row averaged by ``B``); backward ``G B``."""
+
+    @staticmethod
+    def forward(ctx, x, B, Bt):
+        ctx.Bt = Bt
+        return (B @ x.t().contiguous()).t()
+
+    @staticmethod
+    def backward(ctx, g):
+        return (ctx.Bt @ g.t().contiguous()).t(), None, None
+
+
+def _medium_operator(positions, areas, width_mm: float):
+    """``(row, col, weight)`` of ``B_xy = G(x - y) A_y / sum_y G(x - y) A_y`` (rows sum to 1),
     ``G`` the Gaussian of standard deviation ``width_mm`` cut at 3 widths (scipy's k-d tree finds
     the pairs)."""
     from scipy.spatial import cKDTree
@@ -333,7 +397,6 @@ def _medium_operator(positions, areas, width_mm: float) -> torch.Tensor:
     w = np.exp(-0.5 * (dist / width_mm) ** 2) * A[col]
     w /= np.bincount(row, weights=w, minlength=n)[row]
     order = np.lexsort((col, row))
-    crow = np.concatenate([[0], np.cumsum(np.bincount(row, minlength=n))])
-    return _sparse_csr(torch.as_tensor(crow), torch.as_tensor(col[order]),
-                       torch.as_tensor(w[order], dtype=torch.get_default_dtype()), (n, n))
-
+    return (torch.as_tensor(row[order], dtype=torch.long),
+            torch.as_tensor(col[order], dtype=torch.long),
+            torch.as_tensor(w[order], dtype=torch.get_default_dtype()))
