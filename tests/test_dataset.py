@@ -203,11 +203,30 @@ class TestValidation:
         (lambda m: m["impulses"][0].update(file="/etc/passwd"), "inside the dataset folder"),
         (lambda m: m["impulses"][0].update(file="impulses/none.exr"), "must exist; it is missing"),
         (lambda m: m["impulses"].pop(), r"impulses/ must hold only .* extra \['impulses/000011"),
+        (lambda m: m["impulses"][0].update(censored="yes"),
+         r"impulses\[0\].censored must be true or false; got 'yes'"),
     ])
     def test_manifest_errors(self, small, tmp_path, edit, pattern):
         root = _copy(small, tmp_path)
         _edit(root, edit)
         _raises(root, pattern)
+
+    def test_censored_texels_survive_only_when_flagged(self, small, tmp_path):
+        """An unobserved texel's value is a lower bound only in a ``"censored"`` impulse (the
+        simulator flags its impulses); elsewhere the reader zeroes it."""
+        root = _copy(small, tmp_path)
+        man = read_manifest(root)
+        assert all(e["censored"] is True for e in man["impulses"])
+        H, W = man["texture_size"]
+        img = np.zeros((3, H, W), np.float32)
+        img[0, 3, 4], img[0, 5, 6], img[1, 5, 6], img[2, 5, 6] = 7.0, 2.0, 1.0, 0.1
+        write_exr(root / "impulses/000000.exr", img, ["response", "mask", "sigma"])
+        ds = ImpulseDataset(root)
+        assert float(ds[0]["response"][3, 4]) == 7.0 and not bool(ds[0]["mask"][3, 4])
+        _edit(root, lambda m: m["impulses"][0].update(censored=False))
+        item = ImpulseDataset(root)[0]
+        assert float(item["response"][3, 4]) == 0.0
+        assert float(item["response"][5, 6]) == 2.0  # observed texels untouched
 
     def test_extra_file(self, small, tmp_path):
         root = _copy(small, tmp_path)

@@ -123,8 +123,8 @@ class TestLoss:
         masked texels count in neither sum; sigma enters the denominator only."""
         from torchsss.fit.objective import data_loss, energy_loss
 
-        y = torch.tensor([[3.0, 4.0, 0.0, 9.0], [1.0, 0.0, 2.0, 0.0]], dtype=torch.float64)
-        p = torch.tensor([[3.3, 4.4, 1.0, 0.0], [1.0, 0.0, 1.0, 0.0]], dtype=torch.float64)
+        y = torch.tensor([[3.0, 4.0, 0.0, 0.0], [1.0, 0.0, 2.0, 0.0]], dtype=torch.float64)
+        p = torch.tensor([[3.3, 4.4, 1.0, 7.0], [1.0, 0.0, 1.0, 0.0]], dtype=torch.float64)
         m = torch.tensor([[True, True, True, False], [True, True, True, True]])
         s = torch.zeros_like(y)
         want = ((0.09 + 0.16 + 1.0) / 25.0 + 1.0 / 5.0) / 2.0
@@ -137,6 +137,25 @@ class TestLoss:
         assert float(data_loss(p, y, s1, m, "energy", 0.1)) == pytest.approx(want1)
         pp = p.clone().requires_grad_(True)
         assert torch.autograd.gradcheck(lambda q: energy_loss(q, y, s1, m), (pp,))
+
+    def test_censored_texels_are_lower_bounds(self):
+        """An unobserved texel with obs > 0 (a saturated texel's clip level) costs
+        relu(y - p)^2 over y^2 added to the sums: nothing while the prediction is above the
+        bound, what a measured texel would below it; its gradient pushes a low prediction up."""
+        from torchsss.fit.objective import energy_loss
+
+        y = torch.tensor([[3.0, 4.0, 10.0]], dtype=torch.float64)
+        m = torch.tensor([[True, True, False]])
+        s = torch.zeros_like(y)
+        above = torch.tensor([[3.3, 4.4, 12.0]], dtype=torch.float64)
+        below = torch.tensor([[3.3, 4.4, 8.0]], dtype=torch.float64)
+        assert float(energy_loss(above, y, s, m)) == pytest.approx(0.25 / 125.0, rel=1e-12)
+        assert float(energy_loss(below, y, s, m)) == pytest.approx(4.25 / 125.0, rel=1e-12)
+        q = below.clone().requires_grad_(True)
+        energy_loss(q, y, s, m).backward()
+        assert float(q.grad[0, 2]) < 0  # descent raises the prediction toward the bound
+        assert torch.autograd.gradcheck(lambda x: energy_loss(x, y, s, m),
+                                        (below.clone().requires_grad_(True),))
 
     def test_robust_energy_loss_is_the_cauchy_form(self):
         """``robust_scale = s``: the mean over impulses of ``s^2 log(1 + L_i / s^2)`` (against a

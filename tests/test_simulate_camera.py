@@ -42,10 +42,15 @@ class TestHDRCamera:
         sat, floor = shot["saturation"], shot["noise_floor"]
         assert sat == pytest.approx(1.0)
         assert floor == pytest.approx(1e-6)
-        # unseen and saturated texels are masked; their values are zero
+        # unseen and saturated texels are masked; unseen ones read zero, saturated ones their
+        # clip level (a lower bound: simulated impulses are "censored")
         assert not shot["mask"][:, :3].any()
+        assert np.all(shot["response"][:, :3] == 0)
         assert shot["saturated"] > 0
         assert not shot["mask"][truth >= 1.01].any()  # 10 shot-noise sigmas above full well
+        clipped = vis & ~shot["mask"] & (truth > 1e-3)
+        assert clipped.sum() == shot["saturated"]
+        assert np.allclose(shot["response"][clipped], sat)
         # far below the floor: observed, reported as 0 with sigma = floor
         deep = (truth < 1e-8) & vis
         assert shot["mask"][deep].all()

@@ -12,8 +12,10 @@ resampling)::
                              voxels.npz (the simulation grid), visibility.exr
 
 ``response`` is the exitant radiant exitance [W mm^-2] per texel for ``flux`` [W] entering at the
-hit texel; ``sigma`` the per-texel noise std [W mm^-2]; ``mask`` 1 where observed. See
-docs/simulate.md for the full field list.
+hit texel; ``sigma`` the per-texel noise std [W mm^-2]; ``mask`` 1 where observed. An impulse
+whose manifest entry says ``"censored": true`` holds, at unobserved texels with a response > 0, a
+lower bound of the exitance there (a saturated texel: its clip level); the reader zeroes the
+unobserved texels of every other impulse. See docs/simulate.md for the full field list.
 
 :func:`read_manifest` validates the folder and names what is wrong; :class:`ImpulseDataset`
 reads one impulse per item, lazily (a dataset larger than memory streams).
@@ -175,6 +177,8 @@ def read_manifest(root, *, check_files: bool = True) -> dict:
         files.add(e["file"])
         if check_files and not fpath.is_file():
             raise _err(f"{where}.file {e['file']!r} must exist; it is missing")
+        if "censored" in e and not isinstance(e["censored"], bool):
+            raise _err(f"{where}.censored must be true or false; got {e['censored']!r}")
         if "truth" in e:
             tpath = _safe_relpath(root, e["truth"], f"{where}.truth")
             if check_files and not tpath.is_file():
@@ -221,6 +225,10 @@ def read_impulse(root, entry: dict, texture_size, *, truth: bool = True) -> dict
         raise DatasetError(f"read_impulse(): {entry['file']!r} channel mask must be 0 or 1")
     if np.any(sigma < 0):
         raise DatasetError(f"read_impulse(): {entry['file']!r} channel sigma must be >= 0")
+    # a censored impulse's unobserved texels with a response > 0 hold a lower bound (the
+    # saturation level of a clipped texel); elsewhere an unobserved texel's value means nothing
+    if not entry.get("censored", False):
+        resp = np.where(mask > 0.5, resp, np.float32(0.0))
     out = {"response": resp, "mask": mask > 0.5, "sigma": sigma}
     if truth and "truth" in entry:
         tpath = _safe_relpath(root, entry["truth"], "truth")

@@ -63,10 +63,20 @@ def energy_loss(pred, obs, sigma, mask, robust_scale: float = 0.0) -> torch.Tens
     cannot describe (a hit on an edge, where no half-space profile holds; an outlier frame) is
     fitted less the larger its relative error ``sqrt(L_i)`` is against ``s``, instead of pulling
     the coefficients every other hit agrees on. ``s = 0``: the plain mean.
+
+    Censored texels (``mask`` false, ``obs > 0``: a saturated texel's clip level, the lower
+    bound a censored dataset stores, ``torchsss.data.dataset``) add ``relu(y_m - p_m)^2`` to
+    the numerator and ``y_m^2`` to the denominator: a prediction above the bound costs nothing,
+    one below it what a measured texel would.
     """
     m = mask.to(pred.dtype)
     num = (m * (pred - obs) ** 2).sum(1)
-    den = (m * (obs * obs + sigma * sigma)).sum(1).clamp(min=torch.finfo(pred.dtype).tiny)
+    den = (m * (obs * obs + sigma * sigma)).sum(1)
+    # censored texels (unobserved with obs > 0: a saturated texel's clip level, a lower bound):
+    # they count only where the prediction falls below the bound
+    cen = (~mask & (obs > 0)).to(pred.dtype)
+    num = num + (cen * torch.relu(obs - pred) ** 2).sum(1)
+    den = (den + (cen * obs * obs).sum(1)).clamp(min=torch.finfo(pred.dtype).tiny)
     L = num / den
     if robust_scale > 0:
         s2 = float(robust_scale) ** 2

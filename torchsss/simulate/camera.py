@@ -96,8 +96,9 @@ class HDRCamera:
 
     Per texel, with gain ``g = full_well_e / saturation`` [e per W mm^-2]:
     ``counts = Poisson(g * truth) + Normal(0, read_noise_e)``, ``measured = counts / g``.
-    Saturated texels (counts >= full well) are masked; texels below the noise floor are reported
-    as 0 with sigma equal to the floor; the others carry
+    Saturated texels (counts >= full well) are masked and keep the saturation level as their
+    response (a lower bound: the dataset marks the impulse ``"censored"``); texels below the
+    noise floor are reported as 0 with sigma equal to the floor; the others carry
     ``sigma = sqrt(max(measured, 0) / g + floor^2)``, the std a pipeline estimates from the data.
     """
 
@@ -168,7 +169,8 @@ class HDRCamera:
         resp = np.where(below, 0.0, np.minimum(measured, sat))
         sigma = np.sqrt(np.maximum(resp, 0.0) / gain + floor * floor)
         mask = vis & ~saturated
-        resp = np.where(mask, resp, 0.0)
+        # a saturated texel keeps its clip level, the lower bound a censored impulse stores
+        resp = np.where(mask, resp, np.where(vis & saturated, sat, 0.0))
         sigma = np.where(mask, sigma, 0.0)
         return {"response": resp.astype(np.float32), "sigma": sigma.astype(np.float32),
                 "mask": mask, "saturation": sat, "noise_floor": floor,

@@ -275,6 +275,8 @@ def simulate_dataset(out_dir, *, object: str = "sphere", material: str = "marble
                     "hit_position_mm": [float(x) for x in sim.positions[t]],
                     "hit_normal": [float(x) for x in sim.normals[t]],
                     "channel": c, "flux": float(flux_w),
+                    # saturated texels keep their clip level, a lower bound (HDRCamera.capture)
+                    "censored": True,
                 })
         write_json(sim_path, {"config": config, "impulses": plan})
 
