@@ -162,6 +162,24 @@ class TestNearAnEdge:
         assert np.all(err(out[(0.5, "voxel")]) > 0.10)
 
 
+    def test_crease_and_corner_hits_fall_back(self):
+        """A texel on a crease or a corner (its source lies at the other face): the split would
+        be wrong there (half the energy, negative texels), so the impulse is a plain voxel
+        solve, finite and non-negative."""
+        mesh = builtin("plate", 16.0, n_faces=3000)
+        sim = SurfaceSimulator(VoxelGrid.from_mesh(mesh, 0.5), _Uniform(0.02, 1.5),
+                               build_atlas(mesh, 2.0))
+        P, z = sim.positions, sim.positions[:, 2].max()
+        on_x = (np.abs(P[:, 0] - 8.0) < 1e-4) & (np.abs(P[:, 2] - z) < 1e-4)
+        crease = np.flatnonzero(on_x & (np.abs(P[:, 1]) < 1.0))
+        corner = np.flatnonzero(on_x & (np.abs(P[:, 1] - 8.0) < 1e-4))
+        ts = [int(crease[0]), int(corner[0])]
+        assert not any(sim._near_split(0, t)["analytic"] for t in ts)
+        rc = [[int(sim.valid[t]) // sim.W, int(sim.valid[t]) % sim.W] for t in ts]
+        R = sim.impulse_responses(0, rc, np.ones(2))
+        assert np.all(np.isfinite(R)) and R.min() >= 0 and np.all(R.reshape(2, -1).max(1) > 0)
+
+
 class TestHeterogeneous:
     def test_converges_faster_than_the_voxel_solve(self):
         """A veined plate: the analytic near field at 0.5 mm is within a few per cent of itself

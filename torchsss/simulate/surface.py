@@ -283,10 +283,10 @@ class SurfaceSimulator:
         # else the impulse is a plain voxel solve
         x_s = x_h - n_h * z0
         around = g.voxels_within(x_s, 2.0 * h)
-        turned = np.zeros(g.num_voxels, bool)
-        turned[fvox[g.faces["normal"] @ n_h <= _NEAR_COS]] = True
+        turned = g.faces["normal"] @ n_h <= _NEAR_COS
+        gap = np.linalg.norm(g.faces["center"][turned] - x_s, axis=1)
         if (around.size == 0 or not np.isin(around, cells).all()
-                or turned[g.voxels_within(x_s, h)].any()):
+                or (gap.size and float(gap.min()) < h)):
             return {"rhs": self.sources(c)[:, t].toarray()[:, 0], "near_faces": np.zeros(0, int),
                     "beta": np.zeros(0), "j0_face": np.zeros(0),
                     "phi0_face_cell": np.zeros(len(g.faces["voxel"])),
