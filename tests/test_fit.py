@@ -149,13 +149,17 @@ class TestLoss:
         s = torch.zeros_like(y)
         above = torch.tensor([[3.3, 4.4, 12.0]], dtype=torch.float64)
         below = torch.tensor([[3.3, 4.4, 8.0]], dtype=torch.float64)
-        assert float(energy_loss(above, y, s, m)) == pytest.approx(0.25 / 125.0, rel=1e-12)
-        assert float(energy_loss(below, y, s, m)) == pytest.approx(4.25 / 125.0, rel=1e-12)
+        def loss(p):
+            return energy_loss(p, y, s, m, censored=True)
+
+        assert float(loss(above)) == pytest.approx(0.25 / 125.0, rel=1e-12)
+        assert float(loss(below)) == pytest.approx(4.25 / 125.0, rel=1e-12)
         q = below.clone().requires_grad_(True)
-        energy_loss(q, y, s, m).backward()
+        loss(q).backward()
         assert float(q.grad[0, 2]) < 0  # descent raises the prediction toward the bound
-        assert torch.autograd.gradcheck(lambda x: energy_loss(x, y, s, m),
-                                        (below.clone().requires_grad_(True),))
+        assert torch.autograd.gradcheck(loss, (below.clone().requires_grad_(True),))
+        # off (the default): unobserved texels count in neither sum
+        assert float(energy_loss(below, y, s, m)) == pytest.approx(0.25 / 25.0, rel=1e-12)
 
     def test_robust_energy_loss_is_the_cauchy_form(self):
         """``robust_scale = s``: the mean over impulses of ``s^2 log(1 + L_i / s^2)`` (against a

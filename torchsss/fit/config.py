@@ -174,11 +174,16 @@ class LossConfig:
     held-out error of the homogeneous fit from 0.367 to 0.283 and of the full model from 0.357
     to 0.286; ``asinh`` leans on the far field, where an edge or the far side of a thin object
     departs from any half-space profile. ``model_error_floor``: ``delta`` of the asinh form.
+    ``censored``: the energy form also fits the lower bounds of a censored dataset's saturated
+    texels (``torchsss.fit.objective.energy_loss``); off by default: on a 24 mm veined plate
+    whose camera clips at 0.3 of each peak (1,473 saturated texels) it raised the homogeneous
+    fit's held-out error 0.232 -> 0.238 (interior hits 0.090 -> 0.105).
     """
 
     model_error_floor: float = 0.02
     form: str = "energy"
     robust_scale: float = 0.05
+    censored: bool = False
 
 
 @dataclass

@@ -503,7 +503,8 @@ def _sharded_data_loss(model, data: ImpulseData, sel: torch.Tensor, cfg: FitConf
     pred = model.impulse_response(data.texel[mine].to(dev), data.channel[mine].to(dev))
     dl = data_loss(pred, rows["response"].to(dev).to(pred.dtype),
                    rows["sigma"].to(dev).to(pred.dtype), rows["mask"].to(dev),
-                   cfg.loss.form, cfg.loss.model_error_floor, cfg.loss.robust_scale)
+                   cfg.loss.form, cfg.loss.model_error_floor, cfg.loss.robust_scale,
+                   cfg.loss.censored)
     return dl * (mine.numel() / sel.numel()) if ranks.active else dl
 
 

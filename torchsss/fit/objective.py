@@ -46,7 +46,8 @@ def impulse_loss(pred, obs, sigma, mask, model_error_floor: float = 0.02) -> tor
     return per.mean()
 
 
-def energy_loss(pred, obs, sigma, mask, robust_scale: float = 0.0) -> torch.Tensor:
+def energy_loss(pred, obs, sigma, mask, robust_scale: float = 0.0,
+                censored: bool = False) -> torch.Tensor:
     """Mean over impulses of the squared relative L2 error over observed texels, noise-aware:
 
         L_i = sum_m (p_m - y_m)^2 / sum_m (y_m^2 + sigma_m^2)
@@ -64,19 +65,22 @@ def energy_loss(pred, obs, sigma, mask, robust_scale: float = 0.0) -> torch.Tens
     fitted less the larger its relative error ``sqrt(L_i)`` is against ``s``, instead of pulling
     the coefficients every other hit agrees on. ``s = 0``: the plain mean.
 
-    Censored texels (``mask`` false, ``obs > 0``: a saturated texel's clip level, the lower
-    bound a censored dataset stores, ``torchsss.data.dataset``) add ``relu(y_m - p_m)^2`` to
-    the numerator and ``y_m^2`` to the denominator: a prediction above the bound costs nothing,
-    one below it what a measured texel would.
+    With ``censored``, censored texels (``mask`` false, ``obs > 0``: a saturated texel's clip
+    level, the lower bound a censored dataset stores, ``torchsss.data.dataset``) add
+    ``relu(y_m - p_m)^2`` to the numerator and ``y_m^2`` to the denominator: a prediction
+    above the bound costs nothing, one below it what a measured texel would. Without, an
+    unobserved texel counts in neither sum.
     """
     m = mask.to(pred.dtype)
     num = (m * (pred - obs) ** 2).sum(1)
     den = (m * (obs * obs + sigma * sigma)).sum(1)
     # censored texels (unobserved with obs > 0: a saturated texel's clip level, a lower bound):
     # they count only where the prediction falls below the bound
-    cen = (~mask & (obs > 0)).to(pred.dtype)
-    num = num + (cen * torch.relu(obs - pred) ** 2).sum(1)
-    den = (den + (cen * obs * obs).sum(1)).clamp(min=torch.finfo(pred.dtype).tiny)
+    if censored:
+        cen = (~mask & (obs > 0)).to(pred.dtype)
+        num = num + (cen * torch.relu(obs - pred) ** 2).sum(1)
+        den = den + (cen * obs * obs).sum(1)
+    den = den.clamp(min=torch.finfo(pred.dtype).tiny)
     L = num / den
     if robust_scale > 0:
         s2 = float(robust_scale) ** 2
@@ -85,7 +89,8 @@ def energy_loss(pred, obs, sigma, mask, robust_scale: float = 0.0) -> torch.Tens
 
 
 def data_loss(pred, obs, sigma, mask, form: str = "asinh",
-              model_error_floor: float = 0.02, robust_scale: float = 0.0) -> torch.Tensor:
+              model_error_floor: float = 0.02, robust_scale: float = 0.0,
+              censored: bool = False) -> torch.Tensor:
     """The data term of ``loss.form``: ``asinh`` (:func:`impulse_loss`), ``energy``
     (:func:`energy_loss`) or ``both`` (their sum).
 
@@ -94,7 +99,7 @@ def data_loss(pred, obs, sigma, mask, form: str = "asinh",
     prior's held-out error 1.18 scaled against 0.31 unscaled, the homogeneous fit's 0.28)."""
     if form == "asinh":
         return impulse_loss(pred, obs, sigma, mask, model_error_floor)
-    energy = energy_loss(pred, obs, sigma, mask, robust_scale)
+    energy = energy_loss(pred, obs, sigma, mask, robust_scale, censored)
     if form == "energy":
         return energy
     return impulse_loss(pred, obs, sigma, mask, model_error_floor) + energy
