@@ -50,8 +50,11 @@ def reference_rows(root: Path, valid_index) -> dict:
         img = read_exr(root / e["file"], ["response", "mask", "sigma"]).data
         t = read_exr(root / e["truth"], ["response"]).data[0]
         f = float(e["flux"])
-        out["response"].append(img[0].reshape(-1)[vi] / f)
-        out["mask"].append(img[1].reshape(-1)[vi] > 0.5)
+        m = img[1].reshape(-1)[vi] > 0.5
+        r = img[0].reshape(-1)[vi] / f
+        # the format: unobserved texels read 0 unless the impulse is censored
+        out["response"].append(r if e.get("censored", False) else torch.where(m, r, 0.0))
+        out["mask"].append(m)
         out["sigma"].append(img[2].reshape(-1)[vi] / f)
         out["truth"].append(t.reshape(-1)[vi] / f)
     return {k: torch.stack(v) for k, v in out.items()}
