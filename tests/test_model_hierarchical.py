@@ -150,3 +150,22 @@ def test_forward_exports_to_onnx_and_matches_onnxruntime(tmp_path):
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     got = sess.run(None, {"E": E.numpy()})[0]
     assert np.allclose(got, ref, rtol=1e-4, atol=1e-7 * float(np.abs(ref).max()))
+
+
+def test_medium_model_exports_frozen_to_onnx(tmp_path):
+    """``torchsss export``'s path (the frozen inference form) carries the medium average: the
+    weights are evaluated once in torch, so onnxruntime needs no sparse product."""
+    import onnxruntime as ort
+
+    from torchsss.deploy.onnx import export_onnx
+
+    geo = plane_geometry(H=6, W=8, k=5, two_charts=True)
+    model = make_model(geo, split=1.01, medium_mm=0.6)
+    E = torch.rand(2, 2, *model.texture_size, dtype=DT)
+    path = tmp_path / "m.onnx"
+    export_onnx(model, path, example_input=E.float())
+    with torch.no_grad():
+        ref = model(E).float().numpy()
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    got = sess.run(None, {sess.get_inputs()[0].name: E.float().numpy()})[0]
+    assert np.allclose(got, ref, rtol=1e-4, atol=1e-6 * float(np.abs(ref).max()))
