@@ -343,7 +343,8 @@ class SurfaceSimulator:
     @functools.cached_property
     def _face_true(self) -> np.ndarray:
         """``(F,)`` bool: boundary faces whose normal is within ~25 degrees of the true surface's
-        (the nearest valid texel's): a box's faces, not a curved surface's staircase."""
+        (of one of the 8 nearest valid texels'): a box's faces, not a curved surface's
+        staircase."""
         # any of the 8 nearest texels: at a crease the nearest may be the other face's texel
         _, k = self._texel_tree.query(self.grid.faces["center"], k=8)
         dots = np.einsum("fj,fkj->fk", self.grid.faces["normal"], self.normals[k])
