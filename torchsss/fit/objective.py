@@ -74,9 +74,7 @@ def energy_loss(pred, obs, sigma, mask, robust_scale: float = 0.0,
     m = mask.to(pred.dtype)
     num = (m * (pred - obs) ** 2).sum(1)
     den = (m * (obs * obs + sigma * sigma)).sum(1)
-    # censored texels (unobserved with obs > 0: a saturated texel's clip level, a lower bound):
-    # they count only where the prediction falls below the bound
-    if censored:
+    if censored:  # unobserved with obs > 0: a lower bound (docstring)
         cen = (~mask & (obs > 0)).to(pred.dtype)
         num = num + (cen * torch.relu(obs - pred) ** 2).sum(1)
         den = den + (cen * obs * obs).sum(1)

@@ -201,7 +201,7 @@ class GlobalTransfer(TexelSpace):
 
         A vertex no texel maps to takes the mean over the texels.
         """
-        la, ls = self.prior.medium_log_params() if medium else self.prior.texel_log_params()
+        la, ls = self.prior.log_params(medium)
         C = la.shape[0]
         idx = self.texel_vertices.reshape(1, -1).expand(C, -1)
         vw = self._vertex_weight
@@ -224,9 +224,7 @@ class GlobalTransfer(TexelSpace):
             return (0.5 * (m.index_select(1, u) + m.index_select(1, v))
                     for m in self.vertex_log_params(medium))
 
-        la, ls = pair_mean(False)
-        if self.prior.medium_row is not None:
-            la, ls = self.prior.pair_log_params(self.pair_dist, la, ls, *pair_mean(True))
+        la, ls = self.prior.pair_log_params(self.pair_dist, pair_mean)
         rd = self.prior.rd(self.pair_dist, la.exp(), ls.exp())
         logres = self.prior.radial_log(self.pair_dist)
         if self.vertex_residual is not None:
@@ -248,9 +246,7 @@ class GlobalTransfer(TexelSpace):
             return (0.5 * (m.reshape(-1).index_select(0, fu) + m.reshape(-1).index_select(0, fv))
                     for m in self.vertex_log_params(medium))
 
-        la, ls = pair_mean(False)
-        if self.prior.medium_row is not None:
-            la, ls = self.prior.pair_log_params(d, la, ls, *pair_mean(True))
+        la, ls = self.prior.pair_log_params(d, pair_mean)
         rd = self.prior.rd(d, la.exp(), ls.exp())
         logres = self.prior.radial_log(d, channel)
         if self.vertex_residual is not None:

@@ -215,15 +215,12 @@ class LocalTransfer(TexelSpace):
         nbc = self.table[a:b].clamp(min=0).reshape(-1)
         dist = self.dist[a:b]
 
-        def pair_mean(la, ls):
+        def pair_mean(medium):
             """The geometric mean of each entry's two ends, ``(C, n, K2)`` each."""
             return (0.5 * (m[:, a:b, None] + m.index_select(1, nbc).reshape(C, n, K2))
-                    for m in (la, ls))
+                    for m in self.prior.log_params(medium))
 
-        la_p, ls_p = pair_mean(*self.prior.texel_log_params())
-        if self.prior.medium_row is not None:
-            la_p, ls_p = self.prior.pair_log_params(
-                dist, la_p, ls_p, *pair_mean(*self.prior.medium_log_params()))
+        la_p, ls_p = self.prior.pair_log_params(dist, pair_mean)
         # Centre rule everywhere, then the footprint average on the innermost 3x3 slots.
         val = self.prior.rd(dist, la_p.exp(), ls_p.exp())
         fj = self.fp_j
@@ -288,15 +285,12 @@ class LocalTransfer(TexelSpace):
         ft, fs, tj = c * N + t, c * N + s, t * self.kernel_size**2 + j
         d = self.dist.reshape(-1).index_select(0, tj)
 
-        def pair_mean(la, ls):
+        def pair_mean(medium):
             """The geometric mean of each entry's two ends."""
             return (0.5 * (m.reshape(-1).index_select(0, ft) + m.reshape(-1).index_select(0, fs))
-                    for m in (la, ls))
+                    for m in self.prior.log_params(medium))
 
-        la, ls = pair_mean(*self.prior.texel_log_params())
-        if self.prior.medium_row is not None:
-            la, ls = self.prior.pair_log_params(d, la, ls,
-                                                *pair_mean(*self.prior.medium_log_params()))
+        la, ls = self.prior.pair_log_params(d, pair_mean)
         val = self._entry_values(
             la, ls, d, self.h_src.reshape(-1).index_select(0, tj), j, c,
             ft * self.kernel_size**2 + j, ft, fs,

@@ -251,13 +251,23 @@ class PhysicalPrior(nn.Module):
         return torch.sparse_coo_tensor(torch.stack([self.medium_row, self.medium_col]),
                                        self.medium_w, (self.n_texels, self.n_texels))
 
-    def pair_log_params(self, d, la_end, ls_end, la_med, ls_med):
-        """The log coefficients of pairs at distance ``d`` [mm] (elementwise): the ends' mean
-        ``la_end, ls_end`` within ``medium_mm``, the medium's ``la_med, ls_med`` beyond."""
+    def pair_log_params(self, d, pair_mean):
+        """The log coefficients ``(la, ls)`` of pairs at distance ``d`` [mm] (elementwise).
+
+        ``pair_mean(medium)`` gives the pairs' mean of their two ends' log coefficients, of the
+        maps (``medium=False``) or of the medium-averaged maps (``True``); pairs within
+        ``medium_mm`` take the first, farther ones the second (only the first without a
+        medium average)."""
+        la, ls = pair_mean(False)
         if self.medium_row is None:
-            return la_end, ls_end
+            return la, ls
+        la_med, ls_med = pair_mean(True)
         far = d >= self.medium_mm
-        return torch.where(far, la_med, la_end), torch.where(far, ls_med, ls_end)
+        return torch.where(far, la_med, la), torch.where(far, ls_med, ls)
+
+    def log_params(self, medium: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`medium_log_params` when ``medium``, else :meth:`texel_log_params`."""
+        return self.medium_log_params() if medium else self.texel_log_params()
 
     def sigma_a(self) -> torch.Tensor:
         """``(C, N)`` absorption map [mm^-1]."""
