@@ -85,6 +85,24 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    return _leave_rank(_main(argv))
+
+
+def _leave_rank(rc: int) -> int:
+    """Under torchrun, a rank whose command has finished (its files written and closed, the
+    fit's final barrier passed) leaves by ``os._exit``: tearing gloo down while the other rank
+    tears down too aborts a rank now and then (``terminate called without an active exception``,
+    SIGABRT after a complete fit: seen in CI with the process group destroyed at exit, and
+    before that with it left to interpreter finalization). Without torchrun, a plain return."""
+    dist = sys.modules.get("torch.distributed")
+    if dist is None or not dist.is_available() or not dist.is_initialized():
+        return rc
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
+
+
+def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

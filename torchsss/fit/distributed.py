@@ -25,6 +25,7 @@ Imports torch only (no other ``torchsss.fit`` module).
 from __future__ import annotations
 
 import atexit
+import faulthandler
 import os
 from dataclasses import dataclass
 from datetime import timedelta
@@ -145,6 +146,10 @@ def from_env(timeout_s: float = 300.0, device: torch.device | None = None) -> Ra
         return Ranks()
     import torch.distributed as dist
 
+    if not faulthandler.is_enabled():
+        # a rank that dies in native code (gloo, NCCL) prints its Python stack, not only the
+        # launcher's "exitcode -6": the one clue a user (or CI) gets about where it stopped
+        faulthandler.enable()
     if not dist.is_initialized():
         backend = "nccl" if device is not None and device.type == "cuda" else "gloo"
         dist.init_process_group(backend, timeout=timedelta(seconds=float(timeout_s)))
@@ -154,10 +159,12 @@ def from_env(timeout_s: float = 300.0, device: torch.device | None = None) -> Ra
 
 
 def _destroy() -> None:
-    """Destroy the process group while the interpreter is still whole. Left to interpreter
-    finalization, gloo's worker threads can release their last tensors after Python is torn
-    down and abort the process (SIGABRT at exit, seen once in CI after a complete fit; the
-    issue pytorch/pytorch#179291 describes the same crash)."""
+    """Destroy the process group while the interpreter is still whole (for programs that call
+    the fit themselves under torchrun). Left to interpreter finalization, gloo's worker threads
+    can release their last tensors after Python is torn down and abort the process (SIGABRT at
+    exit after a complete fit; pytorch/pytorch#179291 describes the same crash). The CLI does
+    not get here: its ranks leave by ``os._exit`` (``torchsss.cli._leave_rank``), as this
+    teardown too aborted a rank in CI once."""
     import torch.distributed as dist
 
     try:
