@@ -94,6 +94,8 @@ def test_two_gloo_ranks_give_the_one_process_result(dataset, tmp_path, dtype, re
     assert r1.returncode == 0, r1.stderr
     r2 = _torchrun(2, _fit_args(dataset, two, toml))
     assert r2.returncode == 0, r2.stderr[:3000] + "\n...\n" + r2.stderr[-1500:]
+    # the ranks leave by os._exit: rank 0's summary is still printed, once
+    assert r2.stdout.count(f"wrote {two} (8 steps") == 1, r2.stdout
     c1, c2 = F.read_checkpoint(one), F.read_checkpoint(two)
     assert c1["distributed"] == {"world_size": 1, "backend": None}
     assert c2["distributed"] == {"world_size": 2, "backend": "gloo"}
