@@ -5,12 +5,14 @@ training / held-out split as ``scripts/bench_fit.py`` (``make_split(data, 0.2, 0
 the training hits for validation) and prints the held-out relative L2 error against the
 noiseless truth, over the whole face and over texels >= 2 mm from the hit, with the fit time.
 ``--oracle`` evaluates the TRUE voxel coefficients instead (nothing fitted): what the forward
-model allows.
+model allows; ``--oracle-maps`` the TRUE surface maps extruded into the volume (what a volume
+described by surface maps allows).
 
     .venv/bin/python scripts/bench_fit.py --data /tmp/plate40 --object plate40 --only homogeneous
         # (makes the 40 mm plate when missing)
     .venv/bin/python scripts/bench_volume.py --data /tmp/plate40
     .venv/bin/python scripts/bench_volume.py --data /tmp/plate40 --oracle
+    .venv/bin/python scripts/bench_volume.py --data /tmp/plate40 --oracle-maps
 """
 
 from __future__ import annotations
@@ -33,6 +35,9 @@ def main(argv=None) -> int:
     ap.add_argument("--tv-weight", type=float, default=1e-3)
     ap.add_argument("--batch-size", type=int, default=12)
     ap.add_argument("--oracle", action="store_true")
+    ap.add_argument("--oracle-maps", action="store_true",
+                    help="as --oracle, with the TRUE surface maps extruded into the volume "
+                         "(VolumePrior.set_maps) instead of the TRUE voxels")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     import numpy as np
@@ -54,10 +59,13 @@ def main(argv=None) -> int:
     m = VolumePrior(sim.grid, sim.atlas, sim.field.wavelengths_nm, [a.sigma_a] * C,
                     [a.sigma_s_prime] * C, eta=a.eta, follow_depth=True)
     hist = {}
-    if a.oracle:
-        with torch.no_grad():
-            m.log_sigma_a.copy_(torch.as_tensor(np.log(sim.sigma_a)))
-            m.log_sigma_s_prime.copy_(torch.as_tensor(np.log(sim.sigma_s_prime)))
+    if a.oracle or a.oracle_maps:
+        if a.oracle_maps:
+            m.set_maps(sim.texel_sigma_a, sim.texel_sigma_s_prime)
+        else:
+            with torch.no_grad():
+                m.log_sigma_a.copy_(torch.as_tensor(np.log(sim.sigma_a)))
+                m.log_sigma_s_prime.copy_(torch.as_tensor(np.log(sim.sigma_s_prime)))
         # the sources at each hit's own depth (the truth's), the correction of the mean medium
         m.set_reference(np.exp(np.log(sim.texel_sigma_a).mean(1)),
                         np.exp(np.log(sim.texel_sigma_s_prime).mean(1)), sim.field.eta)
@@ -70,6 +78,7 @@ def main(argv=None) -> int:
     e = volume_errors(m, data, hold)
     res = {"data": a.data, "voxels": m.op.n, "train": len(tr), "validation": len(val),
            "holdout": len(hold), "oracle": a.oracle,
+           "oracle_maps": a.oracle_maps,
            "holdout_rel_l2_truth": float(np.mean(e["rel_l2_truth"])),
            "holdout_rel_l2_truth_far": float(np.mean(e["rel_l2_truth_far"])),
            "holdout_rel_l2_observed": float(np.mean(e["rel_l2_observed"])),

@@ -235,3 +235,31 @@ def test_building_needs_a_pair_residual_and_the_same_texels(coarse_plate):
                            pair_residual=True)
     with pytest.raises(ValueError, match="share the atlas's valid texels"):
         hierarchical_from_volume(vol, other)
+
+
+def test_surface_maps_extruded_into_the_volume(slab):
+    """``set_maps``: every voxel takes the maps' value at the valid texel nearest to its centre
+    (a brute-force loop over voxels here); bad maps are refused with their shape."""
+    sim, _ = slab
+    m = VolumePrior(sim.grid, sim.atlas, [635.0], [BASE[0]], [BASE[1]], eta=1.4,
+                    dtype=torch.float64)
+    T = m.n_texels
+    rng = np.random.default_rng(1)
+    sa = rng.uniform(0.01, 0.1, (1, T))
+    ss = rng.uniform(0.5, 2.0, (1, T))
+    m.set_maps(sa, ss)
+    pos, ctr = m.exact.positions, sim.grid.centers
+    got_a = m.log_sigma_a.detach()[0].exp().numpy()
+    got_s = m.log_sigma_s_prime.detach()[0].exp().numpy()
+    for v in rng.choice(len(ctr), 300, replace=False):
+        d = np.sqrt(((pos - ctr[v]) ** 2).sum(1))
+        t = int(np.argmin(np.abs(sa[0] - got_a[v])))  # the texel whose values the voxel took
+        assert got_a[v] == pytest.approx(sa[0, t], rel=1e-12)
+        assert got_s[v] == pytest.approx(ss[0, t], rel=1e-12)
+        assert d[t] <= d.min() + 1e-9, (v, d[t], d.min())  # a nearest one (ties: any)
+    with pytest.raises(ValueError, match=rf"sigma_a must be \(1, {T}\).*got shape \(1, 3\)"):
+        m.set_maps(sa[:, :3], ss)
+    bad = ss.copy()
+    bad[0, 5] = 0.0
+    with pytest.raises(ValueError, match="sigma_s_prime must be .* > 0"):
+        m.set_maps(sa, bad)

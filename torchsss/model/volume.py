@@ -225,6 +225,32 @@ class VolumePrior(nn.Module):
             out = out.index_copy(0, sel, r)
         return out
 
+    @torch.no_grad()
+    def set_maps(self, sigma_a, sigma_s_prime) -> None:
+        """Set every voxel to the coefficients of the valid texel nearest to its centre: the
+        surface maps ``sigma_a, sigma_s_prime (C, T)`` [mm^-1] at the valid texels extruded
+        along the inward normal (the volume a local-homogeneous fit describes). On the 40 mm
+        veined plate the TRUE maps extruded give held-out 0.062 / 0.122 (whole face / >= 2 mm)
+        against the TRUE voxels' 0.060 / 0.060 and the local-homogeneous profile's 0.095 / 0.346
+        with the same maps (``scripts/bench_volume.py --oracle-maps``): a hit's light samples
+        the top millimetre, and the solve describes the veins it crosses.
+        """
+        C, T = self.channels, self.n_texels
+        sa = np.asarray(sigma_a, np.float64)
+        ss = np.asarray(sigma_s_prime, np.float64)
+        for name, v in (("sigma_a", sa), ("sigma_s_prime", ss)):
+            if v.shape != (C, T) or not (np.isfinite(v).all() and (v > 0).all()):
+                raise TorchSSSValueError(
+                    f"VolumePrior.set_maps(): {name} must be ({C}, {T}) (channels, valid "
+                    f"texels), finite and > 0; got shape {v.shape}, min "
+                    f"{float(np.nanmin(v)) if v.size else 'n/a'}")
+        from scipy.spatial import cKDTree
+
+        _, near = cKDTree(self.exact.positions).query(self.grid.centers)
+        dt = self.log_sigma_a.dtype
+        self.log_sigma_a.copy_(torch.as_tensor(np.log(sa[:, near]), dtype=dt))
+        self.log_sigma_s_prime.copy_(torch.as_tensor(np.log(ss[:, near]), dtype=dt))
+
     def total_variation(self, eps: float = 1e-2) -> torch.Tensor:
         """Mean over voxel faces and channels of ``sqrt(|d log sigma|^2 + eps^2)`` for both maps:
         the edge-preserving regularizer that keeps veins sharp and the inverse problem posed."""
