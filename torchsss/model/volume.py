@@ -244,9 +244,7 @@ class VolumePrior(nn.Module):
                     f"VolumePrior.set_maps(): {name} must be ({C}, {T}) (channels, valid "
                     f"texels), finite and > 0; got shape {v.shape}, min "
                     f"{float(np.nanmin(v)) if v.size else 'n/a'}")
-        from scipy.spatial import cKDTree
-
-        _, near = cKDTree(self.exact.positions).query(self.grid.centers)
+        _, near = self.exact._texel_tree.query(self.grid.centers)  # the simulator's k-d tree
         dt = self.log_sigma_a.dtype
         self.log_sigma_a.copy_(torch.as_tensor(np.log(sa[:, near]), dtype=dt))
         self.log_sigma_s_prime.copy_(torch.as_tensor(np.log(ss[:, near]), dtype=dt))
